@@ -1,0 +1,279 @@
+"""Typed configs and presets.
+
+One `Config` holds everything a model, a dataset and a training run need, as small dataclasses
+with a comment per default. `preset(name, **overrides)` returns a fresh config for
+
+- ``tiny``: sized for a 2-core CPU (ResNet-18 at half width trained from scratch, 288 x 162
+  images, 0.8 m pillars, embed 128, 300 queries, 6 layers); a starting point tuned by
+  measurement;
+- ``paper_pillar_r101``, ``paper_voxel_r101``, ``paper_voxel_r50``: the paper's settings
+  (table in shared/reference/msf3ddetr.md).
+
+Overrides use dotted paths with ``__`` in keyword form, e.g.
+``preset("tiny", modality="lidar", head__num_queries=100)``, or ``cfg.set("head.num_queries",
+100)`` (the CLI's ``--set head.num_queries=100``). `Config.to_dict` / `Config.from_dict` make
+configs travel inside checkpoints.
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+import dataclasses
+from dataclasses import dataclass, field
+
+from msf3d_minimal.constants import NUM_CLASSES, PC_RANGE, POST_CENTER_RANGE
+
+MODALITIES = ("fusion", "camera", "lidar")
+
+
+@dataclass
+class DataConfig:
+    pc_range: tuple = PC_RANGE  # model range in LIDAR_TOP (x0, y0, z0, x1, y1, z1), metres
+    image_scale: float = 0.36  # resize factor of the stored images (0.36 x 800x450 = 288x162)
+    num_sweeps: int = 0  # earlier LiDAR sweeps stacked onto the key frame
+    filter_gt: bool = True  # keep GT with points and a center inside pc_range (training)
+
+
+@dataclass
+class FPNConfig:
+    in_channels: tuple = (64, 128, 256, 512)  # channels of the backbone levels fed in
+    out_channels: int = 256  # channels of every output level
+    num_outs: int = 4  # number of output levels
+    start_level: int = 0  # first backbone level used
+    extra: str = "none"  # extra levels: "none" | "conv" (3x3 s2 on the last output) | "maxpool"
+    extra_pool_kernel: int = 1  # max-pool kernel for extra="maxpool" (stride is 2)
+    relu_before_extra: bool = False  # ReLU before the extra conv (image FPN of the voxel configs)
+    norm: bool = False  # BatchNorm + ReLU after lateral and output convs
+
+
+@dataclass
+class CameraConfig:
+    depth: int = 18  # ResNet depth: 18, 34, 50, 101
+    width: float = 0.5  # width multiplier (1.0 = torchvision's channels)
+    style: str = "pytorch"  # "pytorch" (stride on the 3x3) | "caffe" (stride on the 1x1)
+    out_indices: tuple = (0, 1, 2, 3)  # stages returned to the FPN
+    frozen_stages: int = -1  # stages whose weights are frozen (-1: none, 1: stem + stage 1)
+    norm_eval: bool = False  # keep BatchNorm statistics frozen (pretrained backbones)
+    dcn_stages: tuple = (False, False, False, False)  # DCNv2 in the 3x3 convs of each stage
+    mean: tuple = (123.675, 116.28, 103.53)  # normalisation mean, in the channel order below
+    std: tuple = (58.395, 57.12, 57.375)  # normalisation std
+    to_rgb: bool = True  # True: RGB input (torchvision weights); False: BGR (caffe weights)
+    lr_mult: float = 1.0  # learning-rate multiplier of the backbone (0.1 for pretrained)
+    neck: FPNConfig = field(default_factory=lambda: FPNConfig(in_channels=(32, 64, 128, 256), out_channels=128))
+
+
+@dataclass
+class LidarConfig:
+    encoder: str = "pillar"  # "pillar" (PointPillars) | "voxel" (mean VFE + SECOND sparse encoder)
+    voxel_size: tuple = (0.8, 0.8, 8.0)  # metres (x, y, z)
+    max_points: int = 32  # max points kept per voxel
+    max_voxels: tuple = (16000, 16000)  # max voxels (train, test)
+    point_features: int = 5  # x, y, z, intensity, time_lag
+    pillar_channels: int = 64  # PillarFeatureNet output channels
+    # SECOND sparse middle encoder (voxel encoder only): channels per stage
+    sparse_channels: tuple = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128))
+    sparse_out_channels: int = 128  # channels after the last (3,1,1) stride (2,1,1) conv
+    # SECOND 2D BEV backbone
+    backbone_layers: tuple = (3, 5, 5)  # conv layers per stage (after the strided one)
+    backbone_strides: tuple = (2, 2, 2)  # stride of each stage
+    backbone_channels: tuple = (64, 128, 256)  # output channels of each stage
+    neck: FPNConfig = field(
+        default_factory=lambda: FPNConfig(
+            in_channels=(64, 128, 256), out_channels=128, num_outs=4, extra="maxpool",
+            extra_pool_kernel=1, norm=True,
+        )
+    )
+    lr_mult: float = 1.0  # learning-rate multiplier of the LiDAR encoder
+
+
+@dataclass
+class HeadConfig:
+    num_classes: int = NUM_CLASSES  # detection classes
+    embed_dims: int = 128  # transformer width (paper: 256)
+    num_queries: int = 300  # object queries (paper: 900)
+    num_layers: int = 6  # decoder layers
+    num_heads: int = 4  # self-attention heads (paper: 8)
+    ffn_dims: int = 256  # FFN hidden width (paper: 512)
+    dropout: float = 0.1  # dropout in attention, FFN and the fusion output
+    num_levels: int = 4  # feature levels sampled (image and BEV)
+    num_points: int = 1  # sampling points per level
+    code_size: int = 10  # box code: cx, cy, log w, log l, cz, log h, sin, cos, vx, vy
+    topk: int = 300  # boxes kept by NMS-free decoding (clamped to Q x classes)
+    post_center_range: tuple = POST_CENTER_RANGE  # decoded centers outside are dropped
+
+
+@dataclass
+class LossConfig:
+    cls_weight: float = 2.0  # focal loss / cost weight
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    bbox_weight: float = 0.25  # L1 loss / cost weight
+    code_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)  # per code dim
+    distill_weight: float = 0.0  # weight of the set-to-set distillation loss (0: off)
+    distill_score_thr: float = 0.3  # teacher boxes above this score become targets
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 2e-4  # AdamW learning rate
+    weight_decay: float = 0.01
+    grad_clip: float = 35.0  # max L2 norm of all gradients
+    epochs: int = 24
+    batch_size: int = 1
+    warmup_iters: int = 500  # linear warmup from lr / 3
+    warmup_ratio: float = 1.0 / 3.0
+    min_lr_ratio: float = 1e-3  # cosine annealing ends at lr * min_lr_ratio
+    num_workers: int = 0  # DataLoader workers
+    seed: int = 0
+
+
+@dataclass
+class Config:
+    modality: str = "fusion"  # "fusion" | "camera" | "lidar"
+    data: DataConfig = field(default_factory=DataConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    name: str = "tiny"  # preset the config came from
+
+    def __post_init__(self):
+        if self.modality not in MODALITIES:
+            raise ValueError(f"config.modality must be one of {MODALITIES}, got {self.modality!r}")
+
+    # -- dotted access -------------------------------------------------------------------
+    def set(self, path: str, value) -> Config:
+        """Set ``path`` ("head.num_queries") to ``value``; a string value is parsed as a
+        Python literal when it is one ("100" -> 100, "(1, 2)" -> (1, 2))."""
+        *parents, leaf = path.split(".")
+        obj = self
+        for p in parents:
+            if not hasattr(obj, p):
+                raise KeyError(f"config has no section {p!r} (in {path!r})")
+            obj = getattr(obj, p)
+        if not dataclasses.is_dataclass(obj) or leaf not in {f.name for f in dataclasses.fields(obj)}:
+            raise KeyError(f"config has no field {path!r}")
+        if isinstance(value, str):
+            try:
+                value = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                pass
+        old = getattr(obj, leaf)
+        if isinstance(old, tuple) and isinstance(value, list):
+            value = tuple(value)
+        setattr(obj, leaf, value)
+        if path == "modality":
+            self.__post_init__()
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Config:
+        return _from_dict(cls, d)
+
+
+def _from_dict(klass, d):
+    kwargs = {}
+    names = {f.name: f for f in dataclasses.fields(klass)}
+    for key, value in d.items():
+        if key not in names:
+            raise KeyError(f"unknown config field {key!r} for {klass.__name__}")
+        f = names[key]
+        sub = _dataclass_type(klass, f)
+        if sub is not None and isinstance(value, dict):
+            kwargs[key] = _from_dict(sub, value)
+        else:
+            kwargs[key] = _tuplify(value)
+    return klass(**kwargs)
+
+
+def _dataclass_type(klass, f):
+    default = (
+        f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+    )
+    return type(default) if dataclasses.is_dataclass(default) else None
+
+
+def _tuplify(v):
+    if isinstance(v, list):
+        return tuple(_tuplify(x) for x in v)
+    return v
+
+
+# ---------------------------------------------------------------------------------------
+# Presets
+# ---------------------------------------------------------------------------------------
+
+
+def _tiny() -> Config:
+    return Config(name="tiny")
+
+
+def _paper_common(cfg: Config, depth: int) -> Config:
+    cfg.camera = CameraConfig(
+        depth=depth, width=1.0, style="caffe", frozen_stages=1, norm_eval=True,
+        dcn_stages=(False, False, True, True), mean=(103.53, 116.28, 123.675),
+        std=(1.0, 1.0, 1.0), to_rgb=False, lr_mult=0.1,
+    )
+    cfg.head = HeadConfig(embed_dims=256, num_queries=900, num_heads=8, ffn_dims=512)
+    cfg.train = TrainConfig(warmup_iters=2000)
+    return cfg
+
+
+def _paper_pillar_r101() -> Config:
+    cfg = _paper_common(Config(name="paper_pillar_r101"), 101)
+    cfg.data.image_scale = 0.8
+    cfg.data.num_sweeps = 9
+    cfg.camera.neck = FPNConfig(in_channels=(256, 512, 1024, 2048), out_channels=256, num_outs=4,
+                                start_level=0, extra="none", norm=False)
+    cfg.lidar = LidarConfig(
+        encoder="pillar", voxel_size=(0.2, 0.2, 8.0), max_points=20, max_voxels=(40000, 40000),
+        pillar_channels=64, backbone_layers=(3, 5, 5), backbone_strides=(2, 2, 2),
+        backbone_channels=(64, 128, 256),
+        neck=FPNConfig(in_channels=(64, 128, 256), out_channels=256, num_outs=4,
+                       extra="maxpool", extra_pool_kernel=1, norm=True),
+        lr_mult=0.1,
+    )
+    cfg.head.num_queries = 1000  # shipped config (900 in the paper's text)
+    cfg.train.warmup_iters = 4000
+    return cfg
+
+
+def _paper_voxel(depth: int, name: str) -> Config:
+    cfg = _paper_common(Config(name=name), depth)
+    cfg.data.image_scale = 0.74
+    cfg.data.num_sweeps = 9
+    cfg.camera.neck = FPNConfig(in_channels=(256, 512, 1024, 2048), out_channels=256, num_outs=4,
+                                start_level=1, extra="conv", relu_before_extra=True, norm=True)
+    cfg.lidar = LidarConfig(
+        encoder="voxel", voxel_size=(0.1, 0.1, 0.2), max_points=10, max_voxels=(90000, 120000),
+        sparse_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
+        sparse_out_channels=128, backbone_layers=(5, 5), backbone_strides=(1, 2),
+        backbone_channels=(128, 256),
+        neck=FPNConfig(in_channels=(128, 256), out_channels=256, num_outs=4, extra="maxpool",
+                       extra_pool_kernel=1, norm=True),
+    )
+    return cfg
+
+
+PRESETS = {
+    "tiny": _tiny,
+    "paper_pillar_r101": _paper_pillar_r101,
+    "paper_voxel_r101": lambda: _paper_voxel(101, "paper_voxel_r101"),
+    "paper_voxel_r50": lambda: _paper_voxel(50, "paper_voxel_r50"),
+}
+
+
+def preset(name: str, **overrides) -> Config:
+    """A fresh config of preset ``name`` with ``overrides`` applied (``head__num_queries=100``
+    sets ``head.num_queries``)."""
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    cfg = copy.deepcopy(PRESETS[name]())
+    for key, value in overrides.items():
+        cfg.set(key.replace("__", "."), value)
+    return cfg

@@ -1,0 +1,1 @@
+"""loss subpackage (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""ops subpackage (see DESIGN.md)."""
