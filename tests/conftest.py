@@ -1,0 +1,26 @@
+"""Shared test helpers: paths, and the rule for reference implementations.
+
+A test that compares with a reference (the official nuscenes-devkit, spconv) calls
+`need_reference(ok, what)`: locally a missing reference skips the test, under CI=true it fails,
+so CI can never go green without running the comparison.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA_SAMPLES = ROOT / "data_samples"
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+
+def need_reference(ok: bool, what: str) -> None:
+    """Skip (locally) or fail (under CI=true) when the reference ``what`` is not available."""
+    if ok:
+        return
+    if IN_CI:
+        pytest.fail(f"reference {what} is missing under CI=true (see .ci/run)")
+    pytest.skip(f"reference {what} not available")
