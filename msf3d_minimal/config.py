@@ -60,7 +60,9 @@ class CameraConfig:
     std: tuple = (58.395, 57.12, 57.375)  # normalisation std
     to_rgb: bool = True  # True: RGB input (torchvision weights); False: BGR (caffe weights)
     lr_mult: float = 1.0  # learning-rate multiplier of the backbone (0.1 for pretrained)
-    neck: FPNConfig = field(default_factory=lambda: FPNConfig(in_channels=(32, 64, 128, 256), out_channels=128))
+    neck: FPNConfig = field(
+        default_factory=lambda: FPNConfig(in_channels=(32, 64, 128, 256), out_channels=128)
+    )
 
 
 @dataclass
@@ -80,8 +82,12 @@ class LidarConfig:
     backbone_channels: tuple = (64, 128, 256)  # output channels of each stage
     neck: FPNConfig = field(
         default_factory=lambda: FPNConfig(
-            in_channels=(64, 128, 256), out_channels=128, num_outs=4, extra="maxpool",
-            extra_pool_kernel=1, norm=True,
+            in_channels=(64, 128, 256),
+            out_channels=128,
+            num_outs=4,
+            extra="maxpool",
+            extra_pool_kernel=1,
+            norm=True,
         )
     )
     lr_mult: float = 1.0  # learning-rate multiplier of the LiDAR encoder
@@ -153,7 +159,9 @@ class Config:
             if not hasattr(obj, p):
                 raise KeyError(f"config has no section {p!r} (in {path!r})")
             obj = getattr(obj, p)
-        if not dataclasses.is_dataclass(obj) or leaf not in {f.name for f in dataclasses.fields(obj)}:
+        if not dataclasses.is_dataclass(obj) or leaf not in {
+            f.name for f in dataclasses.fields(obj)
+        }:
             raise KeyError(f"config has no field {path!r}")
         if isinstance(value, str):
             try:
@@ -192,9 +200,7 @@ def _from_dict(klass, d):
 
 
 def _dataclass_type(klass, f):
-    default = (
-        f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-    )
+    default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
     return type(default) if dataclasses.is_dataclass(default) else None
 
 
@@ -215,9 +221,16 @@ def _tiny() -> Config:
 
 def _paper_common(cfg: Config, depth: int) -> Config:
     cfg.camera = CameraConfig(
-        depth=depth, width=1.0, style="caffe", frozen_stages=1, norm_eval=True,
-        dcn_stages=(False, False, True, True), mean=(103.53, 116.28, 123.675),
-        std=(1.0, 1.0, 1.0), to_rgb=False, lr_mult=0.1,
+        depth=depth,
+        width=1.0,
+        style="caffe",
+        frozen_stages=1,
+        norm_eval=True,
+        dcn_stages=(False, False, True, True),
+        mean=(103.53, 116.28, 123.675),
+        std=(1.0, 1.0, 1.0),
+        to_rgb=False,
+        lr_mult=0.1,
     )
     cfg.head = HeadConfig(embed_dims=256, num_queries=900, num_heads=8, ffn_dims=512)
     cfg.train = TrainConfig(warmup_iters=2000)
@@ -228,14 +241,31 @@ def _paper_pillar_r101() -> Config:
     cfg = _paper_common(Config(name="paper_pillar_r101"), 101)
     cfg.data.image_scale = 0.8
     cfg.data.num_sweeps = 9
-    cfg.camera.neck = FPNConfig(in_channels=(256, 512, 1024, 2048), out_channels=256, num_outs=4,
-                                start_level=0, extra="none", norm=False)
+    cfg.camera.neck = FPNConfig(
+        in_channels=(256, 512, 1024, 2048),
+        out_channels=256,
+        num_outs=4,
+        start_level=0,
+        extra="none",
+        norm=False,
+    )
     cfg.lidar = LidarConfig(
-        encoder="pillar", voxel_size=(0.2, 0.2, 8.0), max_points=20, max_voxels=(40000, 40000),
-        pillar_channels=64, backbone_layers=(3, 5, 5), backbone_strides=(2, 2, 2),
+        encoder="pillar",
+        voxel_size=(0.2, 0.2, 8.0),
+        max_points=20,
+        max_voxels=(40000, 40000),
+        pillar_channels=64,
+        backbone_layers=(3, 5, 5),
+        backbone_strides=(2, 2, 2),
         backbone_channels=(64, 128, 256),
-        neck=FPNConfig(in_channels=(64, 128, 256), out_channels=256, num_outs=4,
-                       extra="maxpool", extra_pool_kernel=1, norm=True),
+        neck=FPNConfig(
+            in_channels=(64, 128, 256),
+            out_channels=256,
+            num_outs=4,
+            extra="maxpool",
+            extra_pool_kernel=1,
+            norm=True,
+        ),
         lr_mult=0.1,
     )
     cfg.head.num_queries = 1000  # shipped config (900 in the paper's text)
@@ -247,15 +277,33 @@ def _paper_voxel(depth: int, name: str) -> Config:
     cfg = _paper_common(Config(name=name), depth)
     cfg.data.image_scale = 0.74
     cfg.data.num_sweeps = 9
-    cfg.camera.neck = FPNConfig(in_channels=(256, 512, 1024, 2048), out_channels=256, num_outs=4,
-                                start_level=1, extra="conv", relu_before_extra=True, norm=True)
+    cfg.camera.neck = FPNConfig(
+        in_channels=(256, 512, 1024, 2048),
+        out_channels=256,
+        num_outs=4,
+        start_level=1,
+        extra="conv",
+        relu_before_extra=True,
+        norm=True,
+    )
     cfg.lidar = LidarConfig(
-        encoder="voxel", voxel_size=(0.1, 0.1, 0.2), max_points=10, max_voxels=(90000, 120000),
+        encoder="voxel",
+        voxel_size=(0.1, 0.1, 0.2),
+        max_points=10,
+        max_voxels=(90000, 120000),
         sparse_channels=((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128)),
-        sparse_out_channels=128, backbone_layers=(5, 5), backbone_strides=(1, 2),
+        sparse_out_channels=128,
+        backbone_layers=(5, 5),
+        backbone_strides=(1, 2),
         backbone_channels=(128, 256),
-        neck=FPNConfig(in_channels=(128, 256), out_channels=256, num_outs=4, extra="maxpool",
-                       extra_pool_kernel=1, norm=True),
+        neck=FPNConfig(
+            in_channels=(128, 256),
+            out_channels=256,
+            num_outs=4,
+            extra="maxpool",
+            extra_pool_kernel=1,
+            norm=True,
+        ),
     )
     return cfg
 

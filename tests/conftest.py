@@ -24,3 +24,12 @@ def need_reference(ok: bool, what: str) -> None:
     if IN_CI:
         pytest.fail(f"reference {what} is missing under CI=true (see .ci/run)")
     pytest.skip(f"reference {what} not available")
+
+
+def devkit_python() -> Path | None:
+    """The python of the cached nuscenes-devkit venv (tools/setup_devkit.sh), or None."""
+    venv = Path(
+        os.environ.get("MSF3D_DEVKIT_VENV", Path.home() / ".cache/msf3d_minimal/devkit-venv")
+    )
+    py = venv / "bin" / "python"
+    return py if (venv / ".msf3d-devkit-1.2.0").exists() and py.exists() else None
