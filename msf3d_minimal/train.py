@@ -1,0 +1,708 @@
+"""Training: AdamW with lr groups, warmup + cosine schedule, set loss, DDP, resumable checkpoints.
+
+`python -m msf3d_minimal train --dataroot D --version V --out runs/x [--preset tiny]
+[--set head.num_queries=100 ...] [--resume runs/x/latest.pt] [--init-from a.pt b.pt]` trains
+one process, or several under ``torchrun --nproc-per-node N -m msf3d_minimal train ...``
+(gloo on CPU, nccl on CUDA; batch ``cfg.train.batch_size`` per process, as in the paper's
+"batch 1 per GPU on 2 GPUs").
+
+The recipe follows shared/reference/msf3ddetr.md ("Training"), step by step:
+
+1. AdamW (lr ``cfg.train.lr``, weight decay ``cfg.train.weight_decay`` on every parameter, as the
+   reference's mmdet optimizer config does), with lr multipliers for the image backbone
+   (``cfg.camera.lr_mult``) and the LiDAR encoder (``cfg.lidar.lr_mult``).
+2. Linear warmup from ``lr * warmup_ratio`` over ``warmup_iters``, then cosine annealing to
+   ``lr * min_lr_ratio`` at the last iteration.
+3. Loss = `msf3d_minimal.loss.SetCriterion` over every decoder layer (+ set-to-set distillation
+   from a teacher checkpoint when ``cfg.loss.distill_weight > 0``).
+4. Gradient clipping at L2 norm ``cfg.train.grad_clip``.
+5. Checkpoints written atomically (``latest.pt`` every ``--ckpt-every`` steps and at the end of
+   every epoch) with the config, the model, the optimiser, the scheduler, the position in the
+   data order and every process's RNG state, so ``--resume`` continues bit for bit.
+
+Departures from the reference and why:
+- mmcv's CosineAnnealing hook anneals once per epoch; here the cosine is per iteration (smooth
+  for the short runs a laptop allows). The warmup factor multiplies the cosine lr as mmcv's
+  ``warmup="linear"`` does, so at iteration 0 the lr is exactly ``lr * warmup_ratio``.
+- "LiDAR encoder" for ``cfg.lidar.lr_mult`` means the LiDAR branch without its FPN neck (voxel
+  or pillar encoder, middle encoder, SECOND backbone): the parts a pretrained LiDAR model
+  provides, mirroring the image side where the backbone (not the FPN) gets ``cfg.camera.lr_mult``.
+- No photometric distortion / GridMask augmentation (tiny CPU runs; the data order is the only
+  randomness besides dropout).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Sampler
+from torch.utils.data.distributed import DistributedSampler
+
+from msf3d_minimal.config import Config, preset
+from msf3d_minimal.utils import atomic_torch_save, atomic_write_text, seed_everything
+
+CHECKPOINT_FORMAT = "msf3d_minimal.checkpoint/1"
+
+
+# ---------------------------------------------------------------------------------------
+# 1. Optimiser with lr groups
+# ---------------------------------------------------------------------------------------
+
+
+def _optional(module: str, name: str):
+    """``msf3d_minimal.models.<module>.<name>``, or None when that part of the model is absent."""
+    import importlib
+
+    try:
+        return getattr(importlib.import_module(f"msf3d_minimal.models.{module}"), name)
+    except (ImportError, AttributeError):
+        return None
+
+
+def _lr_mult_prefixes(model: torch.nn.Module, cfg: Config) -> list[tuple[str, str, float]]:
+    """(group name, parameter-name prefix, lr multiplier) for the camera backbone and the LiDAR
+    encoder of ``model``, found by module type so that the detector's attribute names may change.
+    """
+    FPN, ResNet, LidarBranch = (
+        _optional("fpn", "FPN"),
+        _optional("resnet", "ResNet"),
+        _optional("lidar_branch", "LidarBranch"),
+    )
+    found = []
+    modules = dict(model.named_modules())
+    cams = [n for n, m in modules.items() if ResNet and isinstance(m, ResNet)]
+    if cams:  # outermost ResNet = the image backbone
+        found.append(
+            ("camera_backbone", f"{cams[0]}." if cams[0] else "", float(cfg.camera.lr_mult))
+        )
+    lidars = [n for n, m in modules.items() if LidarBranch and isinstance(m, LidarBranch)]
+    if lidars:
+        for child_name, child in modules[lidars[0]].named_children():
+            if not (FPN and isinstance(child, FPN)):
+                prefix = f"{lidars[0]}.{child_name}." if lidars[0] else f"{child_name}."
+                found.append(("lidar_encoder", prefix, float(cfg.lidar.lr_mult)))
+    return found
+
+
+def param_groups(model: torch.nn.Module, cfg: Config) -> list[dict]:
+    """AdamW parameter groups: ``camera_backbone`` (lr x cfg.camera.lr_mult), ``lidar_encoder``
+    (lr x cfg.lidar.lr_mult) and ``other`` (lr), each dict with keys ``name``, ``params``,
+    ``lr``, ``lr_mult``, ``weight_decay``. Frozen parameters (requires_grad False) are left out;
+    empty groups are dropped."""
+    prefixes = _lr_mult_prefixes(model, cfg)
+    groups: dict[str, dict] = {}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        group, mult = "other", 1.0
+        for gname, prefix, gmult in prefixes:
+            if name.startswith(prefix):
+                group, mult = gname, gmult
+                break
+        g = groups.setdefault(
+            group,
+            {
+                "name": group,
+                "params": [],
+                "lr": cfg.train.lr * mult,
+                "lr_mult": mult,
+                "weight_decay": cfg.train.weight_decay,
+            },
+        )
+        g["params"].append(p)
+    return list(groups.values())
+
+
+def build_optimizer(model: torch.nn.Module, cfg: Config) -> torch.optim.AdamW:
+    return torch.optim.AdamW(param_groups(model, cfg), lr=cfg.train.lr)
+
+
+# ---------------------------------------------------------------------------------------
+# 2. Schedule: linear warmup, then cosine annealing
+# ---------------------------------------------------------------------------------------
+
+
+class WarmupCosine:
+    """lr factor at iteration ``it`` (0-based), multiplied onto each group's base lr.
+
+    cosine(it) = m + (1 - m) * (1 + cos(pi * it / total)) / 2, m = min_lr_ratio, so 1 at it = 0
+    and m at it = total; during warmup it is scaled by 1 - (1 - it / warmup) * (1 - warmup_ratio),
+    i.e. it starts at warmup_ratio (mmcv's linear warmup). A plain object (not a lambda) so that
+    its numbers travel in the scheduler's state dict."""
+
+    def __init__(
+        self, total_iters: int, warmup_iters: int, warmup_ratio: float, min_lr_ratio: float
+    ):
+        if total_iters < 1:
+            raise ValueError(f"total_iters must be >= 1, got {total_iters}")
+        self.total_iters = int(total_iters)
+        self.warmup_iters = int(warmup_iters)
+        self.warmup_ratio = float(warmup_ratio)
+        self.min_lr_ratio = float(min_lr_ratio)
+
+    def __call__(self, it: int) -> float:
+        t = min(it, self.total_iters) / self.total_iters
+        m = self.min_lr_ratio
+        factor = m + (1.0 - m) * 0.5 * (1.0 + math.cos(math.pi * t))
+        if it < self.warmup_iters:
+            factor *= 1.0 - (1.0 - it / self.warmup_iters) * (1.0 - self.warmup_ratio)
+        return factor
+
+
+def build_scheduler(optimizer, cfg: Config, total_iters: int) -> torch.optim.lr_scheduler.LambdaLR:
+    t = cfg.train
+    fn = WarmupCosine(total_iters, t.warmup_iters, t.warmup_ratio, t.min_lr_ratio)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, fn)
+
+
+# ---------------------------------------------------------------------------------------
+# Checkpoints and RNG state
+# ---------------------------------------------------------------------------------------
+
+
+def rng_state() -> dict:
+    """Python, NumPy and torch (CPU + CUDA) RNG states, as tensors and plain types only (so a
+    checkpoint loads with ``weights_only=True``)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    state = {
+        "python": random.getstate(),
+        "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss),
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    v, internal, gauss = state["python"]
+    random.setstate((v, tuple(internal), gauss))
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    return model.module if isinstance(model, torch.nn.parallel.DistributedDataParallel) else model
+
+
+def save_checkpoint(
+    path, model, cfg: Config, optimizer=None, scheduler=None, progress=None, rng=None, history=None
+) -> None:
+    """Write a checkpoint atomically. Keys: ``format``, ``config`` (Config.to_dict), ``model``
+    (state dict), and for resuming ``optimizer``, ``scheduler``, ``progress`` (epoch,
+    step_in_epoch, global_step, world_size), ``rng`` (list, one state per process) and
+    ``history`` (logged losses). Without the optional parts it is a slim weights file."""
+    ckpt = {
+        "format": CHECKPOINT_FORMAT,
+        "config": cfg.to_dict(),
+        "model": unwrap(model).state_dict(),
+    }
+    if optimizer is not None:
+        ckpt["optimizer"] = optimizer.state_dict()
+    if scheduler is not None:
+        ckpt["scheduler"] = scheduler.state_dict()
+    if progress is not None:
+        ckpt["progress"] = dict(progress)
+    if rng is not None:
+        ckpt["rng"] = rng
+    if history is not None:
+        ckpt["history"] = history
+    atomic_torch_save(ckpt, path)
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Load a checkpoint written by `save_checkpoint` (``weights_only=True``: no code runs).
+
+    Raises FileNotFoundError / ValueError naming the file when it is missing or not ours."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated file, pickle with code, not a torch file
+        raise ValueError(f"checkpoint {path} cannot be loaded with weights_only=True: {e}") from e
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        keys = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"checkpoint {path} lacks the 'model' and 'config' entries (has {keys})")
+    return ckpt
+
+
+def model_from_checkpoint(path, map_location="cpu"):
+    """(model in eval mode, Config) rebuilt from the config stored in checkpoint ``path``."""
+    from msf3d_minimal.models import build_detector
+
+    ckpt = load_checkpoint(path, map_location)
+    cfg = Config.from_dict(ckpt["config"])
+    model = build_detector(cfg)
+    missing, unexpected = model.load_state_dict(ckpt["model"], strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"checkpoint {path} does not fit the model its config builds: "
+            f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, "
+            f"unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''}"
+        )
+    return model.to(map_location).eval(), cfg
+
+
+def init_from_checkpoints(model: torch.nn.Module, paths, log=print) -> dict:
+    """Start ``model`` from single-sensor checkpoints: copy every tensor whose name and shape
+    match, taking each from the first checkpoint (in the order given) that has it.
+
+    Returns ``{"copied": {path: n}, "shape_mismatch": [(path, name, theirs, ours)],
+    "not_initialised": [names]}`` and logs what was not copied (grouped by prefix)."""
+    own = model.state_dict()
+    taken: dict[str, str] = {}
+    report = {"copied": {}, "shape_mismatch": [], "not_initialised": []}
+    for path in paths:
+        theirs = load_checkpoint(path)["model"]
+        n = 0
+        for name, t in theirs.items():
+            if name not in own or name in taken:
+                continue
+            if own[name].shape != t.shape:
+                report["shape_mismatch"].append(
+                    (str(path), name, tuple(t.shape), tuple(own[name].shape))
+                )
+                continue
+            own[name] = t.to(own[name].dtype)
+            taken[name] = str(path)
+            n += 1
+        report["copied"][str(path)] = n
+        log(f"init-from {path}: copied {n} of its {len(theirs)} tensors")
+    model.load_state_dict(own)
+    report["not_initialised"] = [k for k in own if k not in taken]
+    for path, name, a, b in report["shape_mismatch"]:
+        log(f"init-from {path}: not copied {name}: shape {a} != model's {b}")
+    groups: dict[str, int] = {}
+    for k in report["not_initialised"]:
+        prefix = ".".join(k.split(".")[:2])
+        groups[prefix] = groups.get(prefix, 0) + 1
+    if groups:
+        summary = ", ".join(f"{p}.* ({c})" for p, c in sorted(groups.items()))
+        log(f"init-from: {len(report['not_initialised'])} tensors keep their fresh init: {summary}")
+    return report
+
+
+# ---------------------------------------------------------------------------------------
+# Data order that can resume in the middle of an epoch
+# ---------------------------------------------------------------------------------------
+
+
+class ResumableSampler(Sampler):
+    """`DistributedSampler` order (seeded by seed + epoch, independent of the global RNG), minus
+    the first ``skip`` indices of this process's share: the batches a resumed run has done."""
+
+    def __init__(self, dataset, num_replicas: int, rank: int, seed: int, shuffle: bool = True):
+        self.base = DistributedSampler(
+            dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed
+        )
+        self.skip = 0
+
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        self.base.set_epoch(epoch)
+        self.skip = skip
+
+    def __iter__(self):
+        return iter(list(self.base)[self.skip :])
+
+    def __len__(self) -> int:
+        return len(self.base) - self.skip
+
+
+def to_device(batch, device):
+    """Move every tensor of a (nested) batch to ``device``."""
+    if torch.is_tensor(batch):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(to_device(v, device) for v in batch)
+    return batch
+
+
+# ---------------------------------------------------------------------------------------
+# Processes and devices
+# ---------------------------------------------------------------------------------------
+
+
+class Context:
+    """Where this process runs: ``rank``, ``world_size``, ``local_rank``, ``device``."""
+
+    def __init__(self, rank: int, world_size: int, local_rank: int, device: torch.device):
+        self.rank, self.world_size, self.local_rank, self.device = (
+            rank,
+            world_size,
+            local_rank,
+            device,
+        )
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_process(device: str = "auto") -> Context:
+    """Pick the device and, under torchrun (WORLD_SIZE > 1), join the process group: nccl on
+    CUDA (after setting this process's GPU, as nccl requires), gloo on CPU."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"--device must be cpu, cuda or auto, got {device!r}")
+    if device == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError("--device cuda was asked for but torch.cuda.is_available() is False")
+        torch.cuda.set_device(local)
+        dev = torch.device("cuda", local)
+    else:
+        dev = torch.device("cpu")
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    return Context(rank, world, local, dev)
+
+
+def _gather(obj, ctx: Context) -> list:
+    if ctx.world_size == 1:
+        return [obj]
+    out = [None] * ctx.world_size
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def _mean_over_processes(values: dict, ctx: Context) -> dict:
+    if ctx.world_size == 1:
+        return values
+    keys = sorted(values)
+    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=ctx.device)
+    dist.all_reduce(t)
+    return dict(zip(keys, (t / ctx.world_size).tolist()))
+
+
+# ---------------------------------------------------------------------------------------
+# 3-4. One step: forward, set loss (+ distillation), backward, clip, AdamW, schedule
+# ---------------------------------------------------------------------------------------
+
+
+def compute_losses(criterion, outputs: dict, batch: dict) -> dict:
+    """`SetCriterion` on the detector's outputs and the batch's GT (lists per sample)."""
+    return criterion(outputs, batch["gt_boxes"], batch["gt_labels"])
+
+
+def train_step(
+    model,
+    criterion,
+    batch,
+    optimizer,
+    scheduler,
+    grad_clip: float,
+    teacher=None,
+    distiller=None,
+    distill_weight: float = 0.0,
+) -> dict:
+    """One optimisation step; returns the loss terms (floats), ``grad_norm`` and ``lr``."""
+    model.train()
+    outputs = model(batch)
+    losses = compute_losses(criterion, outputs, batch)
+    loss = losses["loss"]
+    if teacher is not None and distill_weight > 0:
+        with torch.no_grad():
+            t_out = teacher(batch)
+        d = distiller(outputs, t_out)
+        losses = {**losses, **{f"distill.{k}": v for k, v in d.items()}}
+        loss = loss + distill_weight * d["loss"]
+    if not torch.isfinite(loss):
+        tokens = batch.get("sample_token")
+        raise FloatingPointError(f"non-finite loss {loss.item()} on samples {tokens}")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    if grad_clip and grad_clip > 0:
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    else:
+        grad_norm = torch.linalg.vector_norm(
+            torch.stack([p.grad.norm() for p in params if p.grad is not None])
+        )
+    lr = optimizer.param_groups[0]["lr"] / optimizer.param_groups[0].get("lr_mult", 1.0)
+    optimizer.step()
+    scheduler.step()
+    out = {k: float(v.detach()) for k, v in losses.items()}
+    out.update(loss=float(loss.detach()), grad_norm=float(grad_norm), lr=lr)
+    return out
+
+
+def _fmt(step_log: dict) -> str:
+    keep = ["loss", "loss_cls", "loss_bbox", "grad_norm"]
+    parts = [f"{k} {step_log[k]:.4g}" for k in keep if k in step_log]
+    if "distill.loss" in step_log:
+        parts.append(f"distill {step_log['distill.loss']:.4g}")
+    return "  ".join(parts + [f"lr {step_log['lr']:.3g}"])
+
+
+# ---------------------------------------------------------------------------------------
+# 5. The loop
+# ---------------------------------------------------------------------------------------
+
+
+def train(
+    cfg: Config,
+    dataroot,
+    version: str,
+    out_dir,
+    *,
+    device: str = "auto",
+    resume=None,
+    init_from=(),
+    teacher=None,
+    split: str = "train",
+    val_split: str | None = None,
+    max_steps: int | None = None,
+    ckpt_every: int = 0,
+    log_every: int = 10,
+    log=print,
+) -> dict:
+    """Train ``cfg`` on ``split`` of the dataset at ``dataroot``; returns ``history`` (per-step
+    logs of rank 0, and per-epoch ``val`` metrics when ``val_split`` is given).
+
+    ``resume``: a ``latest.pt`` to continue (its config replaces ``cfg``). ``max_steps``: stop
+    after that many steps in total (a checkpoint is written), as if interrupted. ``teacher``:
+    a checkpoint whose predictions distil into the student (``cfg.loss.distill_weight``)."""
+    from msf3d_minimal.data import NuScenesDataset, collate
+    from msf3d_minimal.loss import SetCriterion
+    from msf3d_minimal.models import build_detector
+
+    ctx = setup_process(device)
+    say = log if ctx.main else (lambda *a, **k: None)
+    out_dir = Path(out_dir)
+    ckpt = load_checkpoint(resume) if resume else None
+    if ckpt is not None:
+        cfg = Config.from_dict(ckpt["config"])
+    seed_everything(cfg.train.seed + ctx.rank)
+
+    dataset = NuScenesDataset.from_config(cfg, dataroot, version, split=split)
+    if len(dataset) == 0:
+        raise ValueError(f"split {split!r} of {dataroot} ({version}) has no samples")
+    sampler = ResumableSampler(dataset, ctx.world_size, ctx.rank, seed=cfg.train.seed)
+    loader = DataLoader(
+        dataset,
+        batch_size=cfg.train.batch_size,
+        sampler=sampler,
+        collate_fn=collate,
+        num_workers=cfg.train.num_workers,
+    )
+    iters_per_epoch = len(loader)
+    total_iters = iters_per_epoch * cfg.train.epochs
+
+    model = build_detector(cfg).to(ctx.device)
+    if init_from and ckpt is None:
+        init_from_checkpoints(model, init_from, log=say)
+    criterion = (
+        SetCriterion.from_config(cfg) if hasattr(SetCriterion, "from_config") else SetCriterion()
+    )
+    teacher_model = distiller = None
+    if teacher is not None and cfg.loss.distill_weight > 0:
+        from msf3d_minimal.loss.distill import SetDistiller
+
+        teacher_model, _ = model_from_checkpoint(teacher, map_location=ctx.device)
+        teacher_model.requires_grad_(False)
+        distiller = SetDistiller.from_config(cfg)
+    optimizer = build_optimizer(model, cfg)
+    scheduler = build_scheduler(optimizer, cfg, total_iters)
+    if ctx.world_size > 1:
+        ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+
+    epoch, step_in_epoch, global_step, history = 0, 0, 0, {"steps": [], "val": []}
+    if ckpt is not None:
+        unwrap(model).load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        p = ckpt["progress"]
+        if p["world_size"] != ctx.world_size:
+            raise ValueError(
+                f"{resume} was written by {p['world_size']} processes; resume it "
+                f"with as many (now {ctx.world_size}) to keep the data order"
+            )
+        epoch, step_in_epoch, global_step = p["epoch"], p["step_in_epoch"], p["global_step"]
+        history = ckpt.get("history", history)
+        set_rng_state(ckpt["rng"][ctx.rank])
+        say(f"resumed {resume}: epoch {epoch} step {step_in_epoch}/{iters_per_epoch}")
+
+    def checkpoint(name="latest.pt"):
+        rng = _gather(rng_state(), ctx)  # collective: every process calls it
+        if ctx.main:
+            progress = dict(
+                epoch=epoch,
+                step_in_epoch=step_in_epoch,
+                global_step=global_step,
+                world_size=ctx.world_size,
+            )
+            save_checkpoint(
+                out_dir / name, model, cfg, optimizer, scheduler, progress, rng, history
+            )
+
+    n_params = sum(p.numel() for p in model.parameters())
+    say(
+        f"train {cfg.name}/{cfg.modality}: {len(dataset)} samples, {ctx.world_size} process(es) "
+        f"on {ctx.device}, {iters_per_epoch} it/epoch x {cfg.train.epochs} epochs, "
+        f"{n_params / 1e6:.2f} M parameters"
+    )
+    t_last = time.perf_counter()
+    while epoch < cfg.train.epochs:
+        sampler.set_epoch(epoch, skip=step_in_epoch * cfg.train.batch_size)
+        for batch in loader:
+            batch = to_device(batch, ctx.device)
+            step = train_step(
+                model,
+                criterion,
+                batch,
+                optimizer,
+                scheduler,
+                cfg.train.grad_clip,
+                teacher_model,
+                distiller,
+                cfg.loss.distill_weight,
+            )
+            step_in_epoch += 1
+            global_step += 1
+            if global_step % log_every == 0 or step_in_epoch == iters_per_epoch or global_step == 1:
+                step = _mean_over_processes(step, ctx)
+                now = time.perf_counter()
+                step.update(step=global_step, epoch=epoch, time=now - t_last)
+                history["steps"].append(step)
+                say(
+                    f"epoch {epoch + 1}/{cfg.train.epochs} it {step_in_epoch}/{iters_per_epoch}  "
+                    f"{_fmt(step)}  {now - t_last:.2f} s"
+                )
+                t_last = now
+            if ckpt_every and global_step % ckpt_every == 0:
+                checkpoint()
+            if max_steps is not None and global_step >= max_steps:
+                checkpoint()
+                say(
+                    f"stopped after {global_step} steps (--max-steps); resume with "
+                    f"--resume {out_dir / 'latest.pt'}"
+                )
+                return history
+        epoch, step_in_epoch = epoch + 1, 0
+        if val_split is not None and ctx.main:
+            metrics = evaluate_split(
+                unwrap(model), cfg, dataroot, version, val_split, out_dir / f"val_epoch{epoch}"
+            )
+            history["val"].append({"epoch": epoch, **metrics})
+            say(
+                f"epoch {epoch} val ({val_split}): NDS {metrics['nd_score']:.4f} "
+                f"mAP {metrics['mean_ap']:.4f}"
+            )
+        checkpoint()
+    if ctx.main:
+        save_checkpoint(out_dir / "final.pt", model, cfg)  # slim: config + weights
+        atomic_write_text(out_dir / "history.json", json.dumps(history, indent=1))
+        say(f"done: {out_dir / 'final.pt'} (weights + config), {out_dir / 'latest.pt'} (resumable)")
+    return history
+
+
+def evaluate_split(model, cfg: Config, dataroot, version: str, split: str, out_dir) -> dict:
+    """Predict every sample of ``split`` and score it with the nuScenes metric; returns the
+    metrics summary dict (also written under ``out_dir``)."""
+    from msf3d_minimal.predict import evaluate_model
+
+    return evaluate_model(model, cfg, dataroot, version, split, out_dir, log=lambda *a: None)
+
+
+# ---------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------
+
+
+def apply_overrides(cfg: Config, assignments) -> Config:
+    """``--set section.field=value`` strings applied with `Config.set` (values parsed as
+    Python literals where they are)."""
+    for a in assignments or ():
+        if "=" not in a:
+            raise ValueError(f"--set expects section.field=value, got {a!r}")
+        key, value = a.split("=", 1)
+        cfg.set(key.strip(), value.strip())
+    return cfg
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="msf3d train",
+        description="Train an MSF3DDETR model (single process, or several under torchrun).",
+    )
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
+    p.add_argument("--version", default="v1.0-synthetic", help="table folder name, e.g. v1.0-mini")
+    p.add_argument("--split", default="train", help="training split (official name or splits.json)")
+    p.add_argument("--val-split", default=None, help="evaluate on this split after every epoch")
+    p.add_argument("--out", required=True, help="run folder: latest.pt, final.pt, history.json")
+    p.add_argument("--preset", default="tiny", help="config preset (tiny, paper_voxel_r101, ...)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, e.g. --set head.num_queries=100 (repeatable)",
+    )
+    p.add_argument("--resume", default=None, help="continue from a latest.pt (uses its config)")
+    p.add_argument(
+        "--init-from",
+        nargs="+",
+        default=[],
+        metavar="CKPT",
+        help="copy matching tensors from these checkpoints (e.g. camera + lidar)",
+    )
+    p.add_argument("--teacher", default=None, help="teacher checkpoint for distillation")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N steps in total")
+    p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps")
+    p.add_argument("--log-every", type=int, default=10, help="print every N steps")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.resume and (args.overrides or args.preset != "tiny" or args.init_from):
+        raise SystemExit(
+            "--resume takes the config from the checkpoint: drop --preset/--set/--init-from"
+        )
+    cfg = apply_overrides(preset(args.preset), args.overrides)
+    try:
+        train(
+            cfg,
+            args.dataroot,
+            args.version,
+            args.out,
+            device=args.device,
+            resume=args.resume,
+            init_from=args.init_from,
+            teacher=args.teacher,
+            split=args.split,
+            val_split=args.val_split,
+            max_steps=args.max_steps,
+            ckpt_every=args.ckpt_every,
+            log_every=args.log_every,
+        )
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
