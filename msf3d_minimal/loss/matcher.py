@@ -1,0 +1,201 @@
+"""Hungarian matcher: the one-to-one assignment of queries to ground-truth boxes.
+
+DETR-style detectors predict a fixed set of Q boxes and are trained against a set of M GT
+boxes. Before any loss is computed, each GT box is assigned to exactly one query by solving
+the assignment problem (minimum total cost, every GT used once, every query at most once);
+the Q - M unassigned queries are trained as background. Because duplicates of one object
+cannot both be matched, the network learns to predict each object once and needs no NMS.
+
+Cost of assigning query q to GT m (weights of the reference, `msf3ddetr.md`, "Loss"):
+
+    C[q, m] = 2.0 * focal_cost(logit[q, label_m]) + 0.25 * || code[q, :8] - gt_code[m, :8] ||_1
+
+(velocity excluded from the cost, no code weights). The assignment is solved per sample with
+scipy's `linear_sum_assignment` (the reference's choice), on the CPU; costs are computed with
+torch, batched over samples (and decoder layers), on the inputs' device.
+
+Departures from the reference: empty ground truth or zero queries return empty index tensors
+(the reference code crashes); the indices come back sorted by query, on the inputs' device;
+non-finite costs raise a clear error instead of scipy's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+
+from msf3d_minimal.loss.focal import focal_cost
+
+
+class HungarianMatcher:
+    """One-to-one matching of Q predicted boxes to M GT boxes, per sample.
+
+    Args:
+        cls_weight: weight of the focal classification cost (reference: 2.0).
+        bbox_weight: weight of the L1 box cost (reference: 0.25).
+        alpha, gamma, eps: focal cost parameters (reference: 0.25, 2.0, 1e-12).
+        box_dims: code dims in the L1 cost (reference: 8 = cx, cy, log w, log l, cz, log h,
+            sin, cos; velocity excluded).
+    """
+
+    def __init__(
+        self,
+        cls_weight: float = 2.0,
+        bbox_weight: float = 0.25,
+        alpha: float = 0.25,
+        gamma: float = 2.0,
+        eps: float = 1e-12,
+        box_dims: int = 8,
+    ):
+        self.cls_weight = float(cls_weight)
+        self.bbox_weight = float(bbox_weight)
+        self.alpha = float(alpha)
+        self.gamma = float(gamma)
+        self.eps = float(eps)
+        self.box_dims = int(box_dims)
+
+    @classmethod
+    def from_config(cls, loss_cfg) -> HungarianMatcher:
+        """From a `msf3d_minimal.config.LossConfig` (``cfg.loss``) or a whole `Config`."""
+        loss_cfg = getattr(loss_cfg, "loss", loss_cfg)
+        return cls(
+            cls_weight=loss_cfg.cls_weight,
+            bbox_weight=loss_cfg.bbox_weight,
+            alpha=loss_cfg.focal_alpha,
+            gamma=loss_cfg.focal_gamma,
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"HungarianMatcher(cls_weight={self.cls_weight}, bbox_weight={self.bbox_weight}, "
+            f"alpha={self.alpha}, gamma={self.gamma}, box_dims={self.box_dims})"
+        )
+
+    # -- cost ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def cost_batched(
+        self,
+        cls_logits: torch.Tensor,
+        box_code: torch.Tensor,
+        gt_labels: torch.Tensor,
+        gt_code: torch.Tensor,
+    ) -> torch.Tensor:
+        """Cost matrices of B samples whose GT are padded to a common M.
+
+        Args:
+            cls_logits: [B, Q, C]; box_code: [B, Q, D]; gt_labels: [B, M] int64;
+            gt_code: [B, M, D] (D >= box_dims). Padded GT columns give arbitrary costs.
+        Returns:
+            [B, Q, M] float cost.
+        """
+        cls = focal_cost(cls_logits, gt_labels, self.alpha, self.gamma, self.eps)  # (B, Q, M)
+        d = self.box_dims
+        box = torch.cdist(box_code[..., :d], gt_code[..., :d].to(box_code.dtype), p=1)
+        return self.cls_weight * cls + self.bbox_weight * box  # (B, Q, M)
+
+    def cost(self, cls_logits, box_code, gt_labels, gt_code) -> torch.Tensor:
+        """The [Q, M] cost matrix of one sample (arguments as in `__call__`)."""
+        self._check(cls_logits, box_code, gt_labels, gt_code)
+        return self.cost_batched(cls_logits[None], box_code[None], gt_labels[None], gt_code[None])[
+            0
+        ]
+
+    # -- assignment ------------------------------------------------------------------------
+    def __call__(self, cls_logits, box_code, gt_labels, gt_code):
+        """Match the queries of one sample to its GT boxes.
+
+        Args:
+            cls_logits: [Q, C] classification logits.
+            box_code: [Q, 10] predicted box codes (cx, cy, log w, log l, cz, log h, sin, cos,
+                vx, vy; centers in metres).
+            gt_labels: [M] int64 GT classes in [0, C).
+            gt_code: [M, 10] GT box codes (same encoding).
+        Returns:
+            (query_idx, gt_idx): int64 tensors of length min(Q, M), sorted by query, on the
+            inputs' device; query query_idx[k] is assigned to GT gt_idx[k].
+        """
+        return self.match_batch(cls_logits[None], box_code[None], [gt_labels], [gt_code])[0]
+
+    def match_batch(self, cls_logits, box_code, gt_labels, gt_code):
+        """Match B samples at once: costs computed batched, assignments solved per sample.
+
+        Args:
+            cls_logits: [B, Q, C]; box_code: [B, Q, 10].
+            gt_labels: list of B int64 tensors [M_b]; gt_code: list of B tensors [M_b, 10].
+        Returns:
+            list of B pairs (query_idx, gt_idx), each equal to ``self(cls_logits[b], ...)``.
+        """
+        if cls_logits.dim() != 3 or box_code.dim() != 3:
+            raise ValueError(
+                "match_batch: need cls_logits [B, Q, C] and box_code [B, Q, 10], got "
+                f"{tuple(cls_logits.shape)} and {tuple(box_code.shape)}"
+            )
+        b, q, _ = cls_logits.shape
+        if len(gt_labels) != b or len(gt_code) != b:
+            raise ValueError(
+                f"match_batch: {b} samples of predictions but {len(gt_labels)} gt_labels and "
+                f"{len(gt_code)} gt_code entries"
+            )
+        for i in range(b):
+            self._check(cls_logits[i], box_code[i], gt_labels[i], gt_code[i], sample=i)
+        sizes = [int(lab.shape[0]) for lab in gt_labels]
+        dev = cls_logits.device
+        m = max(sizes, default=0)
+        if q == 0 or m == 0:
+            empty = torch.empty(0, dtype=torch.int64, device=dev)
+            return [(empty, empty.clone()) for _ in range(b)]
+        # Pad every sample's GT to m columns so that one batched call computes all costs.
+        labels = cls_logits.new_zeros((b, m), dtype=torch.int64)  # (B, M)
+        codes = box_code.new_zeros((b, m, box_code.shape[-1]))  # (B, M, D)
+        for i, n in enumerate(sizes):
+            labels[i, :n] = gt_labels[i].to(dev)
+            codes[i, :n] = gt_code[i].to(device=dev, dtype=box_code.dtype)
+        cost = self.cost_batched(cls_logits, box_code, labels, codes).cpu().double().numpy()
+        return [self._assign(cost[i, :, :n], dev, i) for i, n in enumerate(sizes)]
+
+    @staticmethod
+    def _assign(cost: np.ndarray, device, sample: int):
+        """Solve one [Q, M] assignment; indices sorted by query (scipy returns them so)."""
+        empty = torch.empty(0, dtype=torch.int64, device=device)
+        if cost.shape[0] == 0 or cost.shape[1] == 0:
+            return empty, empty.clone()
+        if not np.isfinite(cost).all():
+            raise ValueError(
+                f"HungarianMatcher: sample {sample}: the cost matrix has non-finite entries "
+                "(NaN or inf in cls_logits, box_code or gt_code)"
+            )
+        rows, cols = linear_sum_assignment(cost)
+        return (
+            torch.as_tensor(rows, dtype=torch.int64, device=device),
+            torch.as_tensor(cols, dtype=torch.int64, device=device),
+        )
+
+    # -- input checks ----------------------------------------------------------------------
+    def _check(self, cls_logits, box_code, gt_labels, gt_code, sample=None):
+        where = "HungarianMatcher" + ("" if sample is None else f" (sample {sample})")
+        if cls_logits.dim() != 2 or box_code.dim() != 2 or box_code.shape[0] != cls_logits.shape[0]:
+            raise ValueError(
+                f"{where}: need cls_logits [Q, C] and box_code [Q, D] with the same Q, got "
+                f"{tuple(cls_logits.shape)} and {tuple(box_code.shape)}"
+            )
+        if box_code.shape[1] < self.box_dims:
+            raise ValueError(
+                f"{where}: box_code has {box_code.shape[1]} dims, the cost uses {self.box_dims}"
+            )
+        if gt_labels.dim() != 1 or gt_labels.dtype not in (torch.int64, torch.int32):
+            raise ValueError(
+                f"{where}: gt_labels must be an integer tensor [M], got "
+                f"{tuple(gt_labels.shape)} {gt_labels.dtype}"
+            )
+        if gt_code.dim() != 2 or gt_code.shape != (gt_labels.shape[0], box_code.shape[1]):
+            raise ValueError(
+                f"{where}: gt_code must be [M={gt_labels.shape[0]}, {box_code.shape[1]}], got "
+                f"{tuple(gt_code.shape)}"
+            )
+        num_classes = cls_logits.shape[1]
+        if gt_labels.numel() and (gt_labels.min() < 0 or gt_labels.max() >= num_classes):
+            raise ValueError(
+                f"{where}: gt_labels must lie in [0, {num_classes}), got "
+                f"[{int(gt_labels.min())}, {int(gt_labels.max())}]"
+            )
