@@ -1,0 +1,171 @@
+"""MSF3DDETR cross-attention: projection, masks, planted-feature sampling, weights, modalities."""
+
+import pytest
+import torch
+
+from msf3d_minimal.models.attention import (
+    MSF3DCrossAttention,
+    inverse_sigmoid,
+    project_to_cameras,
+    sample_bev_features,
+    sample_camera_features,
+)
+from msf3d_minimal.utils import seed_everything
+
+PAD_HW = (64, 96)  # padded image (H, W)
+F_PIX, CX, CY = 50.0, 40.0, 30.0  # intrinsics of the test cameras (pixels)
+
+
+def _camera(yaw_deg: float) -> torch.Tensor:
+    """lidar2img of a pinhole camera at the origin looking along LIDAR +x rotated by yaw."""
+    yaw = torch.tensor(yaw_deg).deg2rad()
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    # camera axes in the LIDAR frame: z = forward (c, s, 0), x = right (s, -c, 0), y = down
+    R = torch.stack(
+        [
+            torch.stack([s, -c, torch.tensor(0.0)]),
+            torch.tensor([0.0, 0, -1]),
+            torch.stack([c, s, torch.tensor(0.0)]),
+        ]
+    )  # fmt: skip  (cam <- lidar)
+    K = torch.tensor([[F_PIX, 0, CX], [0, F_PIX, CY], [0, 0, 1]])
+    T = torch.eye(4)
+    T[:3, :3] = K @ R
+    return T
+
+
+def _six_cameras(yaws=(0, -60, 60, 180, 120, -120)) -> torch.Tensor:
+    return torch.stack([_camera(y) for y in yaws]).unsqueeze(0)  # (1, 6, 4, 4)
+
+
+def test_known_point_projects_to_expected_grid():
+    l2i = _six_cameras()
+    pt = torch.tensor([[[10.0, 1.0, 0.5]]])  # (1, 1, 3): 10 m ahead, 1 m left, 0.5 m up
+    grid, mask = project_to_cameras(pt, l2i, PAD_HW)
+    u = CX + F_PIX * (-1.0) / 10.0  # x_cam = -y (right), y_cam = -z (down), d = x
+    v = CY + F_PIX * (-0.5) / 10.0
+    expect = torch.tensor([u / PAD_HW[1] * 2 - 1, v / PAD_HW[0] * 2 - 1])
+    torch.testing.assert_close(grid[0, 0, 0], expect)
+    assert bool(mask[0, 0, 0])
+    assert not bool(mask[0, 3, 0])  # CAM_BACK: behind the camera
+
+
+def test_mask_rules():
+    l2i = _six_cameras()
+    pts = torch.tensor(
+        [
+            [
+                [10.0, 0.0, 0.0],  # front camera only
+                [-10.0, 0.0, 0.0],  # back camera only (behind the front one)
+                [10.0, -30.0, 0.0],  # far to the right of the front: outside its image
+                [10.0, -6.0, 0.0],  # about -31 deg: seen by FRONT and FRONT_RIGHT (-60 deg)
+                [0.0, 0.0, 0.0],  # at every camera center: d = 0 -> invalid everywhere
+            ]
+        ]
+    )
+    grid, mask = project_to_cameras(pts, l2i, PAD_HW)  # mask (1, 6, 5)
+    m = mask[0].T  # (5, 6) query x camera
+    assert m[0].tolist() == [True, False, False, False, False, False]
+    assert m[1].tolist() == [False, False, False, True, False, False]
+    assert not m[2, 0] and m[2, 1]  # outside FRONT's image, inside FRONT_RIGHT's
+    assert m[3, 0] and m[3, 1] and m[3].sum() == 2  # two cameras see it
+    assert m[4].sum() == 0
+    # strictly inside (-1, 1): a point exactly on the image border is invalid
+    border = torch.tensor([[[10.0, CX * 10 / F_PIX, 0.0]]])  # u = 0 -> grid x = -1
+    g, mk = project_to_cameras(border, l2i, PAD_HW)
+    assert abs(float(g[0, 0, 0, 0]) + 1) < 1e-6 and not bool(mk[0, 0, 0])
+
+
+def test_sampled_camera_feature_equals_planted_value():
+    seed_everything(0)
+    l2i = _six_cameras()
+    pt = torch.tensor([[[10.0, 1.0, 0.5]]])
+    grid, _ = project_to_cameras(pt, l2i, PAD_HW)
+    u = CX - F_PIX * 1.0 / 10.0  # 35 px
+    v = CY - F_PIX * 0.5 / 10.0  # 27.5 px
+    feats = []
+    for stride in (4, 8, 16, 32):
+        h, w = PAD_HW[0] // stride, PAD_HW[1] // stride
+        f = torch.zeros(1, 6, 3, h, w)
+        # align_corners=False: pixel centre j sits at (j + 0.5) * stride; plant a constant
+        # 2x2 patch around the point so bilinear interpolation returns exactly the value
+        col, row = u / stride - 0.5, v / stride - 0.5
+        c0, r0 = int(col), int(row)
+        f[0, 0, :, r0 : r0 + 2, c0 : c0 + 2] = torch.tensor([1.0, 2.0, float(stride)])[
+            :, None, None
+        ]
+        feats.append(f)
+    sampled = sample_camera_features(feats, grid)  # (1, 1, 6, 4, 3)
+    assert sampled.shape == (1, 1, 6, 4, 3)
+    for lvl, stride in enumerate((4, 8, 16, 32)):
+        torch.testing.assert_close(sampled[0, 0, 0, lvl], torch.tensor([1.0, 2.0, float(stride)]))
+    assert sampled[0, 0, 1:].abs().sum() == 0  # nothing planted in the other cameras
+
+
+def test_bev_sampling_row_is_y_column_is_x():
+    f = torch.zeros(1, 1, 8, 8)
+    f[0, 0, 1, 6] = 5.0  # row 1 (y near y_min), column 6 (x near x_max)
+    ref = torch.tensor([[[(6 + 0.5) / 8, (1 + 0.5) / 8, 0.3]]])  # pixel centre
+    s = sample_bev_features([f], ref)
+    assert s.shape == (1, 1, 1, 1)
+    assert float(s) == pytest.approx(5.0)
+
+
+def _block_inputs(b=2, q=5, c=16):
+    img = [torch.randn(b, 6, c, 64 // s, 96 // s) for s in (4, 8, 16, 32)]
+    bev = [torch.randn(b, c, 32 // 2**i, 32 // 2**i) for i in range(4)]
+    l2i = _six_cameras().expand(b, -1, -1, -1)
+    ref = torch.rand(b, q, 3)
+    return dict(img_feats=img, lidar2img=l2i, pad_hw=PAD_HW, bev_feats=bev), ref
+
+
+@pytest.mark.parametrize("modality", ["fusion", "camera", "lidar"])
+def test_zero_init_weights_are_half_and_shapes(modality):
+    seed_everything(0)
+    b, q, c = 2, 5, 16
+    block = MSF3DCrossAttention(c, modality=modality).eval()
+    feats, ref = _block_inputs(b, q, c)
+    out, aux = block(torch.randn(b, q, c), torch.randn(b, q, c), ref, **feats)
+    assert out.shape == (b, q, c)
+    assert block.output_proj.in_features == c * (2 if modality == "fusion" else 1)
+    if modality in ("fusion", "camera"):
+        assert aux["img_weights"].shape == (b, q, 6, 1, 4)
+        assert aux["img_mask"].shape == (b, q, 6)
+        w, m = aux["img_weights"], aux["img_mask"]
+        assert torch.all(w[m] == 0.5) and torch.all(w[~m] == 0.0)
+    else:
+        assert "img_weights" not in aux
+    if modality in ("fusion", "lidar"):
+        assert aux["bev_weights"].shape == (b, q, 1, 4)
+        assert torch.all(aux["bev_weights"] == 0.5)
+    else:
+        assert "bev_weights" not in aux
+
+
+def test_output_is_residual_plus_fused_plus_position():
+    """Check the block's sum against a hand computation for one query (eval: no dropout)."""
+    seed_everything(1)
+    c = 8
+    block = MSF3DCrossAttention(c, modality="fusion").eval()
+    feats, ref = _block_inputs(1, 3, c)
+    x, pos = torch.randn(1, 3, c), torch.randn(1, 3, c)
+    out, aux = block(x, pos, ref, **feats)
+    from msf3d_minimal.models.attention import denormalize_points
+
+    grid, mask = project_to_cameras(denormalize_points(ref), feats["lidar2img"], PAD_HW)
+    img = sample_camera_features(feats["img_feats"], grid)  # (1, 3, 6, 4, c)
+    img_sum = (img * 0.5 * mask.permute(0, 2, 1)[..., None, None]).sum((2, 3))
+    bev_sum = (sample_bev_features(feats["bev_feats"], ref) * 0.5).sum(2)
+    fused = block.output_proj(torch.cat([img_sum, bev_sum], -1))
+    expect = x + fused + block.position_encoder(inverse_sigmoid(ref))
+    torch.testing.assert_close(out, expect)
+
+
+def test_missing_inputs_and_bad_modality_raise():
+    block = MSF3DCrossAttention(8, modality="camera")
+    with pytest.raises(ValueError, match="img_feats"):
+        block(torch.zeros(1, 2, 8), torch.zeros(1, 2, 8), torch.rand(1, 2, 3))
+    with pytest.raises(ValueError, match="modality"):
+        MSF3DCrossAttention(8, modality="radar")
+    with pytest.raises(ValueError, match="lidar2img"):
+        project_to_cameras(torch.zeros(1, 2, 3), torch.zeros(1, 6, 3, 4), PAD_HW)
