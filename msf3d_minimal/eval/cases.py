@@ -1,0 +1,149 @@
+"""Random metric test cases (GT.json dict + submission dict) that hit the metric's corners.
+
+Used by the tests against the official devkit, the benchmark and lesson 07. A case has samples
+with no GT or no prediction, classes without GT, ties in scores (rounded scores, duplicates),
+NaN velocities, barriers flipped by pi (yaw period), boxes exactly at the class-range boundary
+(integer ego positions, so the distance is exact), num_pts == 0, and bicycles/motorcycles inside,
+outside and exactly on the face of axis-aligned bike racks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from msf3d_minimal.constants import ATTRIBUTES, CLASSES
+
+MEAN_SIZE = {"car": (1.95, 4.62, 1.73), "truck": (2.51, 6.93, 2.84), "bus": (2.94, 10.5, 3.47),
+             "trailer": (2.9, 12.29, 3.87), "construction_vehicle": (2.73, 6.37, 3.19),
+             "pedestrian": (0.67, 0.73, 1.77), "motorcycle": (0.77, 2.11, 1.47),
+             "bicycle": (0.6, 1.7, 1.28), "traffic_cone": (0.41, 0.41, 1.07),
+             "barrier": (2.49, 0.48, 0.98)}  # fmt: skip
+RANGE = {
+    "car": 50,
+    "truck": 50,
+    "bus": 50,
+    "trailer": 50,
+    "construction_vehicle": 50,
+    "pedestrian": 40,
+    "motorcycle": 40,
+    "bicycle": 40,
+    "traffic_cone": 30,
+    "barrier": 30,
+}
+ATTRS = {"car": ATTRIBUTES[:3], "truck": ATTRIBUTES[:3], "bus": ATTRIBUTES[:3],
+         "trailer": ATTRIBUTES[:3], "construction_vehicle": ATTRIBUTES[:3],
+         "pedestrian": ATTRIBUTES[3:6], "motorcycle": ATTRIBUTES[6:], "bicycle": ATTRIBUTES[6:],
+         "traffic_cone": ("",), "barrier": ("",)}  # fmt: skip
+META = {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False,
+        "use_external": False}  # fmt: skip
+
+
+def yaw_quat(yaw: float) -> list:
+    """Quaternion (w, x, y, z) of a rotation by yaw about +z."""
+    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
+
+
+def _box(token, xyz, size, yaw, vel, name, attr, **extra) -> dict:
+    b = {
+        "sample_token": token,
+        "translation": [float(v) for v in xyz],
+        "size": [float(v) for v in size],
+        "rotation": yaw_quat(yaw),
+        "velocity": [float(v) for v in vel],
+        "detection_name": name,
+        "attribute_name": attr,
+    }
+    b.update(extra)  # fmt: skip
+    return b
+
+
+def random_case(
+    seed: int,
+    num_samples: int = 12,
+    max_gt: int = 12,
+    preds_per_gt: float = 1.5,
+    false_positives: int = 6,
+    classes: tuple | None = None,
+    custom_split: bool = False,
+    score_decimals: int | None = 1,
+) -> tuple[dict, dict]:
+    """A random (GT.json dict, submission dict). ``classes`` limits the GT classes (others then
+    have no GT but may have predictions); ``score_decimals`` rounds scores (ties); with
+    ``custom_split`` the submission has extra tokens and a shuffled order."""
+    rng = np.random.default_rng(seed)
+    gt_classes = (
+        list(classes) if classes is not None else list(rng.choice(CLASSES, 7, replace=False))
+    )
+    results, samples, preds = {}, {}, {}
+    for s in range(num_samples):
+        tok = f"s{seed}_{s:03d}"
+        ego = [float(rng.integers(-500, 500)), float(rng.integers(-500, 500)), 0.0]
+        gts, racks, pr = [], [], []
+        n_gt = 0 if rng.random() < 0.15 else int(rng.integers(1, max_gt + 1))
+        for _ in range(n_gt):
+            name = str(rng.choice(gt_classes))
+            r = RANGE[name]
+            kind = rng.random()
+            if kind < 0.1:  # exactly on the class-range boundary (filtered: strict <)
+                off = [float(r), 0.0]
+            elif kind < 0.2:  # just inside
+                off = [0.0, -(r - 0.25)]
+            else:
+                ang, dist = rng.uniform(-np.pi, np.pi), rng.uniform(0, r * 1.15)
+                off = [dist * np.cos(ang), dist * np.sin(ang)]
+            xyz = [ego[0] + off[0], ego[1] + off[1], rng.uniform(-1, 2)]
+            size = np.array(MEAN_SIZE[name]) * rng.uniform(0.8, 1.2, 3)
+            yaw = rng.uniform(-np.pi, np.pi)
+            vel = [np.nan, np.nan] if rng.random() < 0.15 else list(rng.normal(0, 3, 2))
+            attr = str(rng.choice(ATTRS[name])) if rng.random() > 0.1 else ""
+            npts = 0 if rng.random() < 0.1 else int(rng.integers(1, 50))
+            gts.append(_box(tok, xyz, size, yaw, vel, name, attr, num_pts=npts,
+                            detection_score=-1.0))  # fmt: skip
+            for _k in range(rng.poisson(preds_per_gt)):  # noisy detections of this GT
+                noise = rng.choice([0.1, 0.4, 0.9, 1.8, 3.5])
+                pxyz = [xyz[0] + rng.normal(0, noise), xyz[1] + rng.normal(0, noise), xyz[2]]
+                pyaw = yaw + rng.normal(0, 0.3) + (np.pi if rng.random() < 0.2 else 0.0)
+                pvel = (
+                    [np.nan, np.nan]
+                    if rng.random() < 0.1
+                    else list(np.array(vel) + rng.normal(0, 1, 2))
+                )
+                pvel = [0.0 if np.isnan(v) and rng.random() < 0.5 else v for v in pvel]
+                pname = name if rng.random() > 0.1 else str(rng.choice(CLASSES))
+                pattr = str(rng.choice(ATTRS[pname]))
+                pr.append((pxyz, size * rng.uniform(0.7, 1.3, 3), pyaw, pvel, pname, pattr))
+        if rng.random() < 0.35:  # a bike rack with cycles in it, on its face and outside
+            c = [ego[0] + rng.integers(-20, 20), ego[1] + rng.integers(-20, 20), 0.0]
+            rsize = [2.0, 4.0, 2.0]  # w (y), l (x), h
+            racks.append({"translation": c, "size": rsize, "rotation": [1.0, 0.0, 0.0, 0.0]})
+            for dx in (0.5, 2.0, 3.0):  # inside, on the face (x = c + l/2), outside
+                name = str(rng.choice(["bicycle", "motorcycle"]))
+                xyz = [c[0] + dx, c[1] + 0.5, 0.5]
+                gts.append(_box(tok, xyz, MEAN_SIZE[name], 0.3, [0.0, 0.0], name,
+                                "cycle.without_rider", num_pts=5, detection_score=-1.0))  # fmt: skip
+                pr.append((xyz, MEAN_SIZE[name], 0.2, [0.1, 0.0], name, "cycle.without_rider"))
+        for _ in range(int(rng.integers(0, false_positives + 1))):
+            name = str(rng.choice(CLASSES))
+            off = rng.uniform(-55, 55, 2)
+            pr.append(([ego[0] + off[0], ego[1] + off[1], 0.0], MEAN_SIZE[name],
+                       rng.uniform(-3, 3), [0.0, 0.0], name, str(rng.choice(ATTRS[name]))))  # fmt: skip
+        if rng.random() < 0.1:
+            pr = []
+        scores = rng.random(len(pr))
+        if score_decimals is not None:
+            scores = np.round(scores, score_decimals)
+        preds[tok] = [_box(tok, p[0], p[1], p[2], p[3], p[4], p[5], detection_score=float(sc))
+                      for p, sc in zip(pr, scores)]  # fmt: skip
+        results[tok] = gts
+        samples[tok] = {"ego_translation": ego, "bike_racks": racks}
+    order = list(preds)
+    if custom_split:
+        rng.shuffle(order)
+        preds["extra_token"] = []
+        order.append("extra_token")
+    else:
+        rng.shuffle(order)  # the file's order decides ties for official splits
+    sub = {"meta": dict(META), "results": {t: preds[t] for t in order}}
+    gt = {"meta": {"split": "random", "custom_split": custom_split}, "results": results,
+          "samples": samples}  # fmt: skip
+    return gt, sub

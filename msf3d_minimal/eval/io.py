@@ -1,0 +1,339 @@
+"""Reading and validating submissions and ground truth into flat numpy box arrays.
+
+Both a submission (`{"meta", "results"}`) and a GT.json (`{"meta", "results", "samples"}`,
+see DESIGN.md "Metric") become a `BoxSet`: one row per box, boxes of sample 0 first, then
+sample 1, ..., each sample's boxes in list order. That order is the official tool's order
+(it decides score ties), so it is kept exactly.
+
+Boxes are nuScenes global boxes: translation [x, y, z] (center, m), size [w, l, h] (m),
+rotation [w, x, y, z], velocity [vx, vy] (m/s).
+
+Departures from the official loader (nuscenes-devkit 1.2.0), all stricter, never different
+numbers on valid input: a missing ``detection_score`` or ``meta`` is an error (the devkit
+defaults the score to -1); translation, size, rotation and score must be finite (the devkit
+only rejects NaN) and sizes > 0 (the devkit asserts this only for matched pairs); a box's
+``sample_token`` must equal the key it is listed under; the 500-box limit is checked on every
+sample of the file. Velocity may be NaN (the database has NaN velocities too).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from msf3d_minimal.constants import ATTRIBUTES, CLASSES
+
+MAX_BOXES_PER_SAMPLE = 500  # checked on load, before any filtering (devkit cfg)
+BOX_KEYS = ("sample_token", "translation", "size", "rotation", "velocity", "detection_name")
+PRED_KEYS = BOX_KEYS + ("detection_score", "attribute_name")
+GT_KEYS = BOX_KEYS + ("attribute_name", "num_pts")
+RACK_KEYS = ("translation", "size", "rotation")
+_CLASS_INDEX = {name: i for i, name in enumerate(CLASSES)}
+_ATTR_INDEX = {"": -1, **{name: i for i, name in enumerate(ATTRIBUTES)}}
+
+
+@dataclass
+class BoxSet:
+    """Boxes of many samples, flattened. N boxes, S samples.
+
+    tokens: list of S sample tokens (evaluation order); sample: int64 [N] index into tokens;
+    translation [N, 3], size [N, 3], rotation [N, 4] (w, x, y, z), velocity [N, 2] float64;
+    label int64 [N] (index into CLASSES); score float64 [N] (-1 for GT); attr int64 [N]
+    (index into ATTRIBUTES, -1 for ''); num_pts int64 [N] (-1 when unknown, as for predictions).
+    """
+
+    tokens: list
+    sample: np.ndarray
+    translation: np.ndarray
+    size: np.ndarray
+    rotation: np.ndarray
+    velocity: np.ndarray
+    label: np.ndarray
+    score: np.ndarray
+    attr: np.ndarray
+    num_pts: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def take(self, mask_or_index: np.ndarray) -> BoxSet:
+        """The subset of rows selected by a bool mask or index array (same samples)."""
+        m = mask_or_index
+        return BoxSet(
+            self.tokens, self.sample[m], self.translation[m], self.size[m], self.rotation[m],
+            self.velocity[m], self.label[m], self.score[m], self.attr[m], self.num_pts[m],
+        )  # fmt: skip
+
+
+@dataclass
+class GroundTruth:
+    """GT boxes plus what the official tool reads from the database for every sample.
+
+    boxes: BoxSet (score -1); ego: float64 [S, 3] translation of the key-frame LIDAR_TOP ego
+    pose; racks: BoxSet-like arrays of bicycle racks (only sample, translation, size, rotation
+    are used); meta: GT.json meta (``split``, ``custom_split``: when true, predictions are taken
+    in the GT's sample order and extra tokens are ignored, as the devkit does for custom splits).
+    """
+
+    boxes: BoxSet
+    ego: np.ndarray
+    racks: BoxSet
+    meta: dict
+
+    @property
+    def tokens(self) -> list:
+        return self.boxes.tokens
+
+
+def read_json(path: str | Path) -> dict:
+    """json.load with a clear error naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: file not found")
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
+def _column(boxes: list, key: str, width: int, where: str, dtype=np.float64) -> np.ndarray:
+    """Stack ``box[key]`` of every box into [N, width]; name the first bad box on failure."""
+    try:
+        out = np.asarray([b[key] for b in boxes], dtype=dtype)
+        if out.shape == (len(boxes), width) or (width == 0 and out.shape == (len(boxes),)):
+            return out
+    except (KeyError, TypeError, ValueError):
+        pass
+    for i, b in enumerate(boxes):  # slow path only to write a precise message
+        if not isinstance(b, dict):
+            raise ValueError(f"{where}: box {i} is not an object")
+        if key not in b:
+            raise ValueError(f"{where}: box {i} ({b.get('sample_token', '?')}) misses '{key}'")
+        v = b[key]
+        ok = isinstance(v, (list, tuple)) and len(v) == width if width else not isinstance(v, list)
+        if not ok:
+            raise ValueError(
+                f"{where}: box {i} field '{key}' must have {width or 1} values, got {v!r}"
+            )
+        try:
+            np.asarray(v, dtype=dtype)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{where}: box {i} field '{key}' is not numeric: {v!r}") from e
+    raise ValueError(f"{where}: field '{key}' could not be read")
+
+
+def _check_finite(arr: np.ndarray, key: str, where: str, tokens: list, sample: np.ndarray):
+    bad = ~np.isfinite(arr).reshape(len(arr), -1).all(1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(
+            f"{where}: box {i} of sample {tokens[sample[i]]} has a non-finite '{key}' "
+            f"({arr[i].tolist()}); NaN/inf is not allowed there"
+        )
+
+
+def boxes_from_results(
+    results: dict, tokens: list, where: str, is_gt: bool = False, check_limit: bool = True
+) -> BoxSet:
+    """Validate the boxes of ``results[token]`` for ``tokens`` (in that order) into a BoxSet.
+
+    where: a name for error messages (the file). GT boxes need ``num_pts`` and
+    ``attribute_name``; predictions need ``detection_score`` and ``attribute_name`` and may carry
+    ``num_pts`` (the devkit reads it; default -1).
+    """
+    lists = []
+    for tok in tokens:
+        lst = results[tok]
+        if not isinstance(lst, list):
+            raise ValueError(f"{where}: results[{tok!r}] must be a list of boxes")
+        if check_limit and not is_gt and len(lst) > MAX_BOXES_PER_SAMPLE:
+            raise ValueError(
+                f"{where}: sample {tok} has {len(lst)} boxes; at most {MAX_BOXES_PER_SAMPLE} "
+                "boxes per sample are allowed"
+            )
+        lists.append(lst)
+    counts = np.array([len(lst) for lst in lists], dtype=np.int64)
+    boxes = [b for lst in lists for b in lst]
+    sample = np.repeat(np.arange(len(tokens), dtype=np.int64), counts)
+    n = len(boxes)
+    names = _column(boxes, "detection_name", 0, where, dtype=object) if n else np.zeros(0, object)
+    attrs = _column(boxes, "attribute_name", 0, where, dtype=object) if n else np.zeros(0, object)
+    stoks = _column(boxes, "sample_token", 0, where, dtype=object) if n else np.zeros(0, object)
+    try:
+        label = np.array([_CLASS_INDEX[x] for x in names], dtype=np.int64)
+    except (KeyError, TypeError):
+        i = next(i for i, x in enumerate(names) if x not in _CLASS_INDEX)
+        raise ValueError(
+            f"{where}: box {i} of sample {tokens[sample[i]]} has unknown detection_name "
+            f"{names[i]!r}; expected one of {list(CLASSES)}"
+        ) from None
+    try:
+        attr = np.array([_ATTR_INDEX[x] for x in attrs], dtype=np.int64)
+    except (KeyError, TypeError):
+        i = next(i for i, x in enumerate(attrs) if x not in _ATTR_INDEX)
+        raise ValueError(
+            f"{where}: box {i} of sample {tokens[sample[i]]} has unknown attribute_name "
+            f"{attrs[i]!r}; expected '' or one of {list(ATTRIBUTES)}"
+        ) from None
+    tok_arr = np.asarray(tokens, dtype=object)
+    wrong = stoks != tok_arr[sample] if n else np.zeros(0, bool)
+    if np.any(wrong):
+        i = int(np.argmax(wrong))
+        raise ValueError(
+            f"{where}: box {i} is listed under sample {tokens[sample[i]]} but its sample_token "
+            f"is {stoks[i]!r}"
+        )
+
+    def col(key, width):
+        return _column(boxes, key, width, where) if n else np.zeros((0, width))
+
+    translation, size, rotation = col("translation", 3), col("size", 3), col("rotation", 4)
+    velocity = col("velocity", 2)
+    for key, arr in (("translation", translation), ("size", size), ("rotation", rotation)):
+        _check_finite(arr, key, where, tokens, sample)
+    if np.any(size <= 0):
+        i = int(np.argmax((size <= 0).any(1)))
+        raise ValueError(f"{where}: box {i} of sample {tokens[sample[i]]} has size <= 0")
+    if is_gt:
+        score = np.full(n, -1.0)
+        num_pts = _column(boxes, "num_pts", 0, where, dtype=np.int64) if n else np.zeros(0, int)
+    else:
+        score = _column(boxes, "detection_score", 0, where) if n else np.zeros(0)
+        _check_finite(score, "detection_score", where, tokens, sample)
+        has_pts = [("num_pts" in b) for b in boxes]
+        num_pts = np.full(n, -1, dtype=np.int64)
+        if any(has_pts):
+            idx = np.nonzero(has_pts)[0]
+            num_pts[idx] = [int(boxes[i]["num_pts"]) for i in idx]
+    return BoxSet(
+        list(tokens), sample, translation, size, rotation, velocity, label, score, attr,
+        num_pts.astype(np.int64),
+    )  # fmt: skip
+
+
+def _need(d, keys, where):
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a JSON object at the top level")
+    for k in keys:
+        if k not in d:
+            raise ValueError(f"{where}: missing top-level key '{k}'")
+
+
+def load_gt(gt: dict | str | Path) -> GroundTruth:
+    """Validate a GT.json (path or loaded dict) into a GroundTruth.
+
+    Every sample of ``results`` needs an entry in ``samples`` with ``ego_translation`` [3] and
+    ``bike_racks`` (list of {translation, size, rotation}).
+    """
+    where = str(gt) if isinstance(gt, (str, Path)) else "GT"
+    data = read_json(gt) if isinstance(gt, (str, Path)) else gt
+    _need(data, ("meta", "results", "samples"), where)
+    results, samples = data["results"], data["samples"]
+    tokens = list(results)
+    if not tokens:
+        raise ValueError(f"{where}: the ground truth has no samples")
+    missing = [t for t in tokens if t not in samples]
+    if missing:
+        raise ValueError(
+            f"{where}: samples section misses token {missing[0]} (and {len(missing) - 1} more)"
+        )
+    boxes = boxes_from_results(results, tokens, where, is_gt=True)
+    try:
+        ego = np.asarray([samples[t]["ego_translation"] for t in tokens], dtype=np.float64)
+    except KeyError as e:
+        raise ValueError(f"{where}: a samples entry misses {e}") from None
+    if ego.shape != (len(tokens), 3) or not np.isfinite(ego).all():
+        raise ValueError(f"{where}: ego_translation must be 3 finite numbers per sample")
+    rack_lists, rack_sample = [], []
+    for s, t in enumerate(tokens):
+        racks = samples[t].get("bike_racks")
+        if not isinstance(racks, list):
+            raise ValueError(f"{where}: samples[{t!r}]['bike_racks'] must be a list")
+        rack_lists.extend(racks)
+        rack_sample.extend([s] * len(racks))
+    r = rack_lists
+    k = len(r)
+    rw = f"{where} bike_racks"
+    racks = BoxSet(
+        tokens, np.asarray(rack_sample, dtype=np.int64),
+        _column(r, "translation", 3, rw) if k else np.zeros((0, 3)),
+        _column(r, "size", 3, rw) if k else np.zeros((0, 3)),
+        _column(r, "rotation", 4, rw) if k else np.zeros((0, 4)),
+        np.zeros((k, 2)), np.zeros(k, np.int64), np.zeros(k), np.zeros(k, np.int64),
+        np.zeros(k, np.int64),
+    )  # fmt: skip
+    meta = data["meta"] if isinstance(data["meta"], dict) else {}
+    return GroundTruth(boxes, ego, racks, meta)
+
+
+def load_submission(results: dict | str | Path, gt: GroundTruth) -> tuple[BoxSet, dict]:
+    """Validate a submission (path or loaded dict) against the GT's sample set.
+
+    Returns (boxes, meta). Official split (``gt.meta['custom_split']`` false or absent): the
+    submission's sample set must equal the GT's, boxes are kept in the file's sample order.
+    Custom split: samples are taken in the GT's order, extra tokens ignored, a missing one is an
+    error (as the devkit's load_prediction_of_sample_tokens).
+    """
+    where = str(results) if isinstance(results, (str, Path)) else "submission"
+    data = read_json(results) if isinstance(results, (str, Path)) else results
+    _need(data, ("results", "meta"), where)
+    res = data["results"]
+    if not isinstance(res, dict):
+        raise ValueError(f"{where}: 'results' must be an object {{sample_token: [boxes]}}")
+    gt_tokens = set(gt.tokens)
+    for tok, lst in res.items():
+        if isinstance(lst, list) and len(lst) > MAX_BOXES_PER_SAMPLE:
+            raise ValueError(
+                f"{where}: sample {tok} has {len(lst)} boxes; at most {MAX_BOXES_PER_SAMPLE} "
+                "boxes per sample are allowed"
+            )
+    if gt.meta.get("custom_split", False):
+        missing = [t for t in gt.tokens if t not in res]
+        if missing:
+            raise ValueError(
+                f"{where}: {len(missing)} sample(s) of the split are missing, e.g. {missing[0]}"
+            )
+        tokens = list(gt.tokens)
+    else:
+        tokens = list(res)
+        if set(tokens) != gt_tokens:
+            extra = [t for t in tokens if t not in gt_tokens]
+            missing = [t for t in gt.tokens if t not in res]
+            raise ValueError(
+                f"{where}: the sample set differs from the ground truth: {len(missing)} missing "
+                f"(e.g. {missing[:1]}), {len(extra)} not in the GT (e.g. {extra[:1]})"
+            )
+    boxes = boxes_from_results(res, tokens, where)
+    # rows stay in the submission's order; sample indices point into the GT's token list
+    gt_index = {t: i for i, t in enumerate(gt.tokens)}
+    remap = np.array([gt_index[t] for t in tokens], dtype=np.int64)
+    boxes.sample = remap[boxes.sample] if len(boxes) else boxes.sample
+    boxes.tokens = list(gt.tokens)
+    return boxes, data["meta"]
+
+
+def dumps(obj) -> str:
+    """JSON text as the devkit writes it: indent 2, NaN as a bare NaN."""
+
+    def clean(x):
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        if isinstance(x, np.generic):
+            return x.item()
+        return x
+
+    return json.dumps(clean(obj), indent=2)
+
+
+def nan_equal(a: float, b: float, tol: float = 1e-9) -> bool:
+    """True when both are NaN or |a - b| <= tol (used by tests and notebooks)."""
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return abs(a - b) <= tol
