@@ -398,33 +398,22 @@ def _mean_over_processes(values: dict, ctx: Context) -> dict:
 # ---------------------------------------------------------------------------------------
 
 
-def compute_losses(criterion, outputs: dict, batch: dict) -> dict:
-    """`SetCriterion` on the detector's outputs and the batch's GT (lists per sample)."""
-    return criterion(outputs, batch["gt_boxes"], batch["gt_labels"])
-
-
 def train_step(
-    model,
-    criterion,
-    batch,
-    optimizer,
-    scheduler,
-    grad_clip: float,
-    teacher=None,
-    distiller=None,
-    distill_weight: float = 0.0,
+    model, criterion, batch, optimizer, scheduler, grad_clip: float, teacher=None, distiller=None
 ) -> dict:
-    """One optimisation step; returns the loss terms (floats), ``grad_norm`` and ``lr``."""
+    """One optimisation step; returns the loss terms (floats), ``grad_norm`` and ``lr``.
+
+    ``criterion``: `SetCriterion` (GT loss); with a ``teacher`` model, ``distiller`` (a
+    `DistillationLoss`) gives GT + weighted distillation terms in one dict instead."""
     model.train()
-    outputs = model(batch)
-    losses = compute_losses(criterion, outputs, batch)
-    loss = losses["loss"]
-    if teacher is not None and distill_weight > 0:
+    outputs = model(batch)  # cls_logits, box_code: (L, B, Q, 10)
+    if teacher is not None:
         with torch.no_grad():
-            t_out = teacher(batch)
-        d = distiller(outputs, t_out)
-        losses = {**losses, **{f"distill.{k}": v for k, v in d.items()}}
-        loss = loss + distill_weight * d["loss"]
+            teacher_outputs = teacher(batch)
+        losses = distiller(outputs, teacher_outputs, batch)
+    else:
+        losses = criterion(outputs, batch)  # the collated batch holds gt_boxes / gt_labels lists
+    loss = losses["loss"]
     if not torch.isfinite(loss):
         tokens = batch.get("sample_token")
         raise FloatingPointError(f"non-finite loss {loss.item()} on samples {tokens}")
@@ -471,6 +460,7 @@ def train(
     split: str = "train",
     val_split: str | None = None,
     max_steps: int | None = None,
+    max_samples: int | None = None,
     ckpt_every: int = 0,
     log_every: int = 10,
     log=print,
@@ -482,7 +472,7 @@ def train(
     after that many steps in total (a checkpoint is written), as if interrupted. ``teacher``:
     a checkpoint whose predictions distil into the student (``cfg.loss.distill_weight``)."""
     from msf3d_minimal.data import NuScenesDataset, collate
-    from msf3d_minimal.loss import SetCriterion
+    from msf3d_minimal.loss import DistillationLoss, SetCriterion
     from msf3d_minimal.models import build_detector
 
     ctx = setup_process(device)
@@ -496,6 +486,8 @@ def train(
     dataset = NuScenesDataset.from_config(cfg, dataroot, version, split=split)
     if len(dataset) == 0:
         raise ValueError(f"split {split!r} of {dataroot} ({version}) has no samples")
+    if max_samples is not None:  # the first N samples of the split (quick runs, tests)
+        dataset = torch.utils.data.Subset(dataset, range(min(max_samples, len(dataset))))
     sampler = ResumableSampler(dataset, ctx.world_size, ctx.rank, seed=cfg.train.seed)
     loader = DataLoader(
         dataset,
@@ -510,16 +502,14 @@ def train(
     model = build_detector(cfg).to(ctx.device)
     if init_from and ckpt is None:
         init_from_checkpoints(model, init_from, log=say)
-    criterion = (
-        SetCriterion.from_config(cfg) if hasattr(SetCriterion, "from_config") else SetCriterion()
-    )
+    criterion = SetCriterion.from_config(cfg.loss, num_classes=cfg.head.num_classes)
     teacher_model = distiller = None
-    if teacher is not None and cfg.loss.distill_weight > 0:
-        from msf3d_minimal.loss.distill import SetDistiller
-
+    if teacher is not None:
+        if cfg.loss.distill_weight <= 0:
+            raise ValueError("--teacher needs --set loss.distill_weight=W with W > 0")
         teacher_model, _ = model_from_checkpoint(teacher, map_location=ctx.device)
         teacher_model.requires_grad_(False)
-        distiller = SetDistiller.from_config(cfg)
+        distiller = DistillationLoss.from_config(cfg.loss, criterion)
     optimizer = build_optimizer(model, cfg)
     scheduler = build_scheduler(optimizer, cfg, total_iters)
     if ctx.world_size > 1:
@@ -575,7 +565,6 @@ def train(
                 cfg.train.grad_clip,
                 teacher_model,
                 distiller,
-                cfg.loss.distill_weight,
             )
             step_in_epoch += 1
             global_step += 1
@@ -609,6 +598,9 @@ def train(
                 f"mAP {metrics['mean_ap']:.4f}"
             )
         checkpoint()
+    if ctx.world_size > 1:  # DDP keeps the replicas equal; check it, it is cheap
+        checksum = float(sum(p.double().sum() for p in unwrap(model).state_dict().values()))
+        history["replica_checksums"] = _gather(checksum, ctx)
     if ctx.main:
         save_checkpoint(out_dir / "final.pt", model, cfg)  # slim: config + weights
         atomic_write_text(out_dir / "history.json", json.dumps(history, indent=1))
@@ -670,6 +662,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--teacher", default=None, help="teacher checkpoint for distillation")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--max-steps", type=int, default=None, help="stop after N steps in total")
+    p.add_argument("--max-samples", type=int, default=None, help="use the first N samples only")
     p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument("--log-every", type=int, default=10, help="print every N steps")
     return p
@@ -695,6 +688,7 @@ def main(argv=None) -> int:
             split=args.split,
             val_split=args.val_split,
             max_steps=args.max_steps,
+            max_samples=args.max_samples,
             ckpt_every=args.ckpt_every,
             log_every=args.log_every,
         )

@@ -1,0 +1,241 @@
+"""The main job: ``python -m msf3d_minimal demo [--out outputs/demo]``.
+
+On the committed ``data_samples`` (a tiny nuScenes-format dataset):
+
+1. model: the pretrained tiny fusion model ``data_samples/checkpoints/tiny_fusion.pt`` (it holds
+   its config). When that file is missing the demo says so loudly and runs the same pipeline
+   with the seeded, untrained tiny fusion model: its numbers are then meaningless (about 0),
+   and every output says so (``"untrained": true`` in ``summary.json``). Nothing is made up;
+2. predictions for every sample of the split (default ``val``), all decoder layers from one
+   forward pass -> ``results.json`` (nuScenes submission, global frame, last layer);
+3. metrics: the nuScenes metric (`msf3d_minimal.eval.evaluate`) -> ``metrics_summary.json`` and
+   ``metrics_details.json``, plus the paper's breakdowns (ego distance, object size, decoder
+   layer) -> ``breakdowns.json``;
+4. figures: BEV plot and 6-camera grid of the first sample with GT and predictions
+   (`msf3d_minimal.viz`), precision-recall curves (`msf3d_minimal.eval` plots);
+5. a printed metrics table and the wall time. At most a minute on a laptop CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from msf3d_minimal.utils import atomic_write_text, seed_everything
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA_SAMPLES = ROOT / "data_samples"
+CHECKPOINT = DATA_SAMPLES / "checkpoints" / "tiny_fusion.pt"
+SCORE_THR = 0.3  # predictions drawn in the figures (all of them are evaluated)
+
+UNTRAINED_BANNER = """
+################################################################################
+#  NO PRETRAINED CHECKPOINT: {ckpt} is missing.
+#  The demo runs the real pipeline with the seeded, UNTRAINED tiny fusion model.
+#  Its predictions are random and its metrics (about 0) are MEANINGLESS.
+#  Train one with `python -m msf3d_minimal train ...` and pass --checkpoint.
+################################################################################
+"""
+
+
+def find_version(dataroot: Path) -> str:
+    """The one ``v1.0-*`` table folder under ``dataroot`` (error naming the folder if not one)."""
+    names = sorted(p.name for p in Path(dataroot).glob("v1.0-*") if p.is_dir())
+    if len(names) != 1:
+        raise FileNotFoundError(
+            f"{dataroot}: expected exactly one v1.0-* table folder, found {names or 'none'}; "
+            "pass --version"
+        )
+    return names[0]
+
+
+def load_model(checkpoint: Path, log=print):
+    """(model, cfg, trained?) from ``checkpoint``, or the seeded untrained tiny fusion model."""
+    from msf3d_minimal.config import preset
+    from msf3d_minimal.models import build_detector
+    from msf3d_minimal.train import model_from_checkpoint
+
+    if Path(checkpoint).is_file():
+        model, cfg = model_from_checkpoint(checkpoint)
+        log(f"model: {checkpoint} ({cfg.name}/{cfg.modality})")
+        return model, cfg, True
+    banner = UNTRAINED_BANNER.format(ckpt=checkpoint)
+    log(banner)
+    print(banner, file=sys.stderr)
+    seed_everything(0)
+    cfg = preset("tiny")
+    return build_detector(cfg).eval(), cfg, False
+
+
+def run_demo(
+    out_dir="outputs/demo",
+    dataroot=DATA_SAMPLES,
+    version=None,
+    split="val",
+    checkpoint=CHECKPOINT,
+    figures: bool = True,
+    log=print,
+) -> dict:
+    """Run the demo; returns ``summary`` (also written to ``out_dir/summary.json``)."""
+    from msf3d_minimal.data import NuScenesDataset
+    from msf3d_minimal.eval.gt import gt_from_tables
+    from msf3d_minimal.eval.io import dumps
+    from msf3d_minimal.eval.metric import evaluate_with_details
+    from msf3d_minimal.predict import predict_dataset, to_submission
+
+    t0 = time.perf_counter()
+    torch.set_num_threads(min(torch.get_num_threads(), 4))
+    out_dir, dataroot = Path(out_dir), Path(dataroot)
+    version = version or find_version(dataroot)
+    model, cfg, trained = load_model(checkpoint, log)
+
+    # 2. predictions: every decoder layer from one pass
+    dataset = NuScenesDataset.from_config(cfg, dataroot, version, split=split)
+    layers = range(cfg.head.num_layers)
+    dets = predict_dataset(model, dataset, layers, log=log)
+    subs = {layer: to_submission(d, cfg) for layer, d in dets.items()}
+    last = cfg.head.num_layers - 1
+    atomic_write_text(out_dir / "results.json", json.dumps(subs[last]))
+
+    # 3. metrics and breakdowns
+    gt = gt_from_tables(dataroot, version, split)
+    summary, details = evaluate_with_details(gt, subs[last])
+    atomic_write_text(out_dir / "metrics_summary.json", dumps(summary))
+    atomic_write_text(out_dir / "metrics_details.json", dumps(details))
+    breakdowns = compute_breakdowns(gt, subs)
+    atomic_write_text(out_dir / "breakdowns.json", dumps(breakdowns))
+
+    # 4. figures
+    written = draw_figures(out_dir, dataset, dets[last], details) if figures else []
+
+    seconds = time.perf_counter() - t0
+    result = {
+        "untrained": not trained,
+        "checkpoint": str(checkpoint) if trained else None,
+        "dataroot": str(dataroot),
+        "version": version,
+        "split": split,
+        "samples": len(dataset),
+        "nd_score": summary["nd_score"],
+        "mean_ap": summary["mean_ap"],
+        "tp_errors": summary["tp_errors"],
+        "breakdowns": breakdowns,
+        "figures": [str(p) for p in written],
+        "seconds": seconds,
+    }
+    if not trained:
+        result["note"] = "untrained model: these metrics are meaningless (see the banner)"
+    atomic_write_text(out_dir / "summary.json", dumps(result))
+    log(metrics_table(summary, breakdowns, trained))
+    log(
+        f"outputs in {out_dir}/ ({len(written)} figures); {len(dataset)} samples in {seconds:.1f} s"
+    )
+    return result
+
+
+def compute_breakdowns(gt, subs: dict) -> dict:
+    """The paper's breakdowns: mAP by ego distance and by object size (last layer), and NDS /
+    mAP of every decoder layer (`msf3d_minimal.eval.breakdown`)."""
+    from msf3d_minimal.eval import breakdown
+
+    last = max(subs)
+    return {
+        "distance": breakdown.by_distance(gt, subs[last]),
+        "size": breakdown.by_size(gt, subs[last]),
+        "layer": breakdown.by_layer(gt, [subs[k] for k in sorted(subs)]),
+    }
+
+
+def draw_figures(out_dir: Path, dataset, dets: dict, details: dict) -> list[Path]:
+    """BEV + camera grid of the first sample, PR curves; returns the PNG paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from msf3d_minimal import viz
+    from msf3d_minimal.eval import plots
+
+    item = dataset[0]
+    det = dets[item["sample_token"]]
+    keep = det["scores"] > SCORE_THR
+    pred_boxes, pred_labels = det["boxes"][keep], det["labels"][keep]
+    paths = []
+    fig = viz.plot_bev(item["points"], item["gt_boxes"], item["gt_labels"], pred_boxes, pred_labels)
+    paths.append(_save(fig, out_dir / "bev.png", plt))
+    fig = viz.plot_camera_grid(
+        item["images"],
+        item["lidar2img"],
+        item["gt_boxes"],
+        item["gt_labels"],
+        pred_boxes,
+        pred_labels,
+    )
+    paths.append(_save(fig, out_dir / "cameras.png", plt))
+    fig = plots.plot_pr_curves(details)
+    paths.append(_save(fig, out_dir / "pr_curves.png", plt))
+    return paths
+
+
+def _save(fig, path: Path, plt) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=72)
+    plt.close(fig)
+    return path
+
+
+def metrics_table(summary: dict, breakdowns: dict, trained: bool) -> str:
+    """Markdown table of NDS, mAP, TP errors, the distance / size / layer breakdowns."""
+    rows = [("NDS", summary["nd_score"]), ("mAP", summary["mean_ap"])]
+    names = {
+        "trans_err": "mATE",
+        "scale_err": "mASE",
+        "orient_err": "mAOE",
+        "vel_err": "mAVE",
+        "attr_err": "mAAE",
+    }
+    rows += [(names[k], summary["tp_errors"][k]) for k in names]
+    for kind in ("distance", "size"):
+        rows += [(f"mAP {kind} {b}", v) for b, v in breakdowns[kind].items()]
+    rows += [(f"NDS layer {k}", v) for k, v in breakdowns["layer"].items()]
+    head = "| metric | value |\n|---|---|"
+    lines = [f"| {name} | {value:.4f} |" for name, value in rows]
+    warn = "" if trained else "\n(UNTRAINED model: the numbers above are meaningless)"
+    return "\n".join([head, *lines]) + warn
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="msf3d demo",
+        description="Main job: tiny fusion model on data_samples -> predictions -> metrics -> "
+        "figures, with a printed metrics table.",
+    )
+    p.add_argument("--out", default="outputs/demo", help="output folder (default outputs/demo)")
+    p.add_argument("--dataroot", default=str(DATA_SAMPLES), help="dataset (default data_samples)")
+    p.add_argument("--version", default=None, help="table folder (default: the one v1.0-*)")
+    p.add_argument("--split", default="val", help="split to evaluate (default val)")
+    p.add_argument("--checkpoint", default=str(CHECKPOINT), help="model checkpoint")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    run_demo(
+        args.out,
+        args.dataroot,
+        args.version,
+        args.split,
+        Path(args.checkpoint),
+        figures=not args.no_figures,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

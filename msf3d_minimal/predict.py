@@ -1,0 +1,172 @@
+"""Predict: a checkpoint -> a nuScenes submission JSON for every sample of a split.
+
+``python -m msf3d_minimal predict --checkpoint CKPT --dataroot D --version V [--split S]
+--out results.json [--all-layers]``. The checkpoint holds its config (`train.save_checkpoint`),
+so no model options are needed. Steps:
+
+1. rebuild the model from the checkpoint's config and load its weights (``weights_only``);
+2. read the split with `NuScenesDataset` (its GT plays no part in predicting);
+3. one forward pass per batch; NMS-free top-K decoding of the last decoder layer
+   (`BoxCoder.decode_topk`, as `model.predict` does) and, with ``--all-layers``, of every layer
+   from the same pass (for the per-layer breakdown of the paper);
+4. LIDAR_TOP boxes -> global nuScenes boxes and the submission dict with
+   `msf3d_minimal.eval.export` (the one place where that conversion lives), written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from msf3d_minimal.utils import atomic_write_text
+
+
+def decode_layers(model, outputs: dict, batch: dict, layers, topk: int | None = None) -> dict:
+    """Detections of several decoder layers from one forward pass.
+
+    Args:
+        model: the detector (its ``box_coder`` decodes, its ``cfg.head.topk`` is the default K).
+        outputs: ``model(batch)`` with ``cls_logits`` / ``box_code`` [L, B, Q, 10].
+        layers: decoder layer indices (negative counts from the last).
+    Returns:
+        {layer: [per-sample dict(boxes [N, 9], scores [N], labels [N], sample_token)]} with the
+        same content as ``model.predict(batch, layer=layer)``.
+    """
+    topk = model.cfg.head.topk if topk is None else topk
+    num_layers = outputs["cls_logits"].shape[0]
+    result = {}
+    for layer in layers:
+        if not -num_layers <= layer < num_layers:
+            raise IndexError(f"layer {layer} out of range for {num_layers} decoder layers")
+        cls_logits, box_code = (
+            outputs["cls_logits"][layer],
+            outputs["box_code"][layer],
+        )  # (B, Q, 10)
+        dets = []
+        for i in range(cls_logits.shape[0]):
+            det = model.box_coder.decode_topk(cls_logits[i], box_code[i], topk)
+            det["sample_token"] = batch["sample_token"][i]
+            dets.append(det)
+        result[layer % num_layers] = dets
+    return result
+
+
+@torch.no_grad()
+def predict_dataset(model, dataset, layers=(-1,), batch_size: int = 1, log=print) -> dict:
+    """Run ``model`` (eval mode) over every sample of ``dataset``.
+
+    Returns {layer: {sample_token: detection dict (LIDAR_TOP boxes) + ``lidar2ego`` and
+    ``ego2global`` [4, 4] of that sample}}, samples in dataset order."""
+    from msf3d_minimal.data import collate
+    from msf3d_minimal.train import to_device
+
+    model.eval()
+    device = next(model.parameters()).device
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
+    out: dict = {}
+    t0 = time.perf_counter()
+    for batch in loader:
+        batch = to_device(batch, device)
+        per_layer = decode_layers(model, model(batch), batch, layers)
+        for layer, dets in per_layer.items():
+            for i, det in enumerate(dets):
+                det = {k: v.cpu() if torch.is_tensor(v) else v for k, v in det.items()}
+                det["lidar2ego"] = batch["lidar2ego"][i].cpu()
+                det["ego2global"] = batch["ego2global"][i].cpu()
+                out.setdefault(layer, {})[det["sample_token"]] = det
+    n = len(dataset)
+    log(f"predicted {n} samples in {time.perf_counter() - t0:.1f} s")
+    return out
+
+
+def to_submission(detections: dict, cfg) -> dict:
+    """{sample_token: detection dict} (LIDAR_TOP) -> nuScenes submission dict (global frame)."""
+    from msf3d_minimal.eval import export
+
+    return export.to_submission(
+        detections, use_camera=cfg.modality != "lidar", use_lidar=cfg.modality != "camera"
+    )
+
+
+def predict_split(
+    model, cfg, dataroot, version: str, split: str | None, layers=(-1,), log=print
+) -> dict:
+    """{layer: submission dict} for every sample of ``split``."""
+    from msf3d_minimal.data import NuScenesDataset
+
+    dataset = NuScenesDataset.from_config(cfg, dataroot, version, split=split)
+    per_layer = predict_dataset(model, dataset, layers, log=log)
+    return {layer: to_submission(dets, cfg) for layer, dets in per_layer.items()}
+
+
+def evaluate_model(
+    model, cfg, dataroot, version: str, split: str, out_dir, log=print, layers=(-1,)
+) -> dict:
+    """Predict ``split``, write ``results.json`` (last layer) under ``out_dir`` and score it with
+    `msf3d_minimal.eval.evaluate`; returns the metrics summary of the last layer (with
+    ``per_layer`` {layer: summary} when several layers are asked for)."""
+    from msf3d_minimal.eval import evaluate
+    from msf3d_minimal.eval.gt import gt_from_tables
+
+    out_dir = Path(out_dir)
+    subs = predict_split(model, cfg, dataroot, version, split, layers, log)
+    gt = gt_from_tables(dataroot, version, split)
+    last = max(subs)
+    atomic_write_text(out_dir / "results.json", json.dumps(subs[last]))
+    summary = evaluate(gt, subs[last])
+    if len(subs) > 1:
+        summary = dict(summary, per_layer={layer: evaluate(gt, s) for layer, s in subs.items()})
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="msf3d predict",
+        description="Write a nuScenes submission JSON for every sample of a split "
+        "(the checkpoint holds its config).",
+    )
+    p.add_argument("--checkpoint", required=True, help="checkpoint written by train (or final.pt)")
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
+    p.add_argument("--version", default="v1.0-synthetic", help="table folder, e.g. v1.0-mini")
+    p.add_argument("--split", default=None, help="split name (default: every sample)")
+    p.add_argument("--out", required=True, help="submission JSON to write")
+    p.add_argument(
+        "--all-layers",
+        action="store_true",
+        help="also write results_layer{l}.json for every decoder layer (one pass)",
+    )
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    return p
+
+
+def main(argv=None) -> int:
+    from msf3d_minimal.train import model_from_checkpoint
+
+    args = build_parser().parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda was asked for but torch.cuda.is_available() is False")
+    model, cfg = model_from_checkpoint(args.checkpoint, map_location=args.device)
+    layers = range(cfg.head.num_layers) if args.all_layers else (-1,)
+    subs = predict_split(model, cfg, args.dataroot, args.version, args.split, layers)
+    out = Path(args.out)
+    last = max(subs)
+    atomic_write_text(out, json.dumps(subs[last]))
+    n = len(subs[last]["results"])
+    boxes = sum(len(v) for v in subs[last]["results"].values())
+    print(f"wrote {out}: {n} samples, {boxes} boxes ({cfg.name}/{cfg.modality}, layer {last})")
+    if args.all_layers:
+        for layer, sub in subs.items():
+            path = out.with_name(f"{out.stem}_layer{layer}{out.suffix}")
+            atomic_write_text(path, json.dumps(sub))
+        print(f"wrote {len(subs)} per-layer files {out.stem}_layer*.json beside it")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
