@@ -60,6 +60,10 @@ class CameraConfig:
     std: tuple = (58.395, 57.12, 57.375)  # normalisation std
     to_rgb: bool = True  # True: RGB input (torchvision weights); False: BGR (caffe weights)
     lr_mult: float = 1.0  # learning-rate multiplier of the backbone (0.1 for pretrained)
+    size_divisor: int = 32  # images are padded (bottom, right) to a multiple of this
+    # torchvision-layout ResNet state dict to start from ("" = from scratch); such weights need
+    # style "pytorch" and RGB ImageNet mean/std (camera_branch.use_torchvision_weights sets them)
+    pretrained: str = ""
     neck: FPNConfig = field(
         default_factory=lambda: FPNConfig(in_channels=(32, 64, 128, 256), out_channels=128)
     )
@@ -76,6 +80,9 @@ class LidarConfig:
     # SECOND sparse middle encoder (voxel encoder only): channels per stage
     sparse_channels: tuple = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128))
     sparse_out_channels: int = 128  # channels after the last (3,1,1) stride (2,1,1) conv
+    sparse_base_channels: int = 16  # channels of the first SubM conv (conv_input)
+    # padding of the stride-2 sparse conv ending stages 1..3 (z: 41 -> 21 -> 11 -> 5 -> 2)
+    sparse_down_paddings: tuple = (1, 1, (0, 1, 1))
     # SECOND 2D BEV backbone
     backbone_layers: tuple = (3, 5, 5)  # conv layers per stage (after the strided one)
     backbone_strides: tuple = (2, 2, 2)  # stride of each stage
