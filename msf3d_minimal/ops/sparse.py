@@ -282,6 +282,11 @@ class _SparseConvBase(nn.Module):
                 f"{type(self).__name__}: expected {self.in_channels} input channels, got "
                 f"features {tuple(x.features.shape)}"
             )
+        if x.features.dtype != self.weight.dtype:
+            raise TypeError(
+                f"{type(self).__name__}: features are {x.features.dtype} but the weight is "
+                f"{self.weight.dtype}"
+            )
         rb = self._rulebook(x)
         w = self.weight.flatten(2).permute(2, 1, 0)  # (K, cin, cout)
         out = _RulebookConv.apply(x.features, w, rb.pairs, rb.out_coords.shape[0])  # (V', cout)
