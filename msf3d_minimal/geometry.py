@@ -208,6 +208,19 @@ def box_corners(boxes):
     return stack([x, y, z], -1)  # (N, 8, 3)
 
 
+def box_corners_quat(translation, size, rotation) -> np.ndarray:
+    """Corners [N, 8, 3] (float64) of boxes given as nuScenes records: center [N, 3], size
+    [N, 3] (w, l, h) and a full (w, x, y, z) rotation [N, 4] (roll and pitch included).
+
+    Same corner order as ``box_corners`` and the devkit's ``Box.corners()``.
+    """
+    t = _np64(translation).reshape(-1, 3)
+    size = _np64(size).reshape(-1, 3)
+    R = _np64(quat_to_rotmat(_np64(rotation).reshape(-1, 4)))  # (N, 3, 3)
+    local = _CORNER_SIGNS[None] * size[:, None, [1, 0, 2]] / 2  # (N, 8, 3): l, w, h axes
+    return np.einsum("nij,nkj->nki", R, local) + t[:, None, :]
+
+
 def boxes_lidar_to_global(boxes, lidar2ego, ego2global) -> dict:
     """Box tensors [N, 9] (or [N, 7], velocity 0) in LIDAR_TOP -> nuScenes global boxes.
 

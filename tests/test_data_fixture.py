@@ -71,6 +71,7 @@ def write_tiny_nuscenes(
     yaw_rate: float = 0.0,
     seed: int = 0,
     version: str = VERSION,
+    write_images: bool = True,
 ) -> dict:
     """Write the dataset under ``root``; return facts tests check against (world points...)."""
     root = Path(root)
@@ -199,9 +200,10 @@ def write_tiny_nuscenes(
             for ch in CAMERAS:
                 ts = key_us + CAMERA_OFFSETS_US[ch]
                 fname = f"samples/{ch}/{logname}__{ch}__{ts}.jpg"
-                (root / fname).parent.mkdir(parents=True, exist_ok=True)
-                img = rng.integers(0, 255, (image_size[1], image_size[0], 3), dtype=np.uint8)
-                Image.fromarray(img).save(root / fname, quality=80)
+                if write_images:  # (False: tables only, for tests that skip images)
+                    (root / fname).parent.mkdir(parents=True, exist_ok=True)
+                    img = rng.integers(0, 255, (image_size[1], image_size[0], 3), dtype=np.uint8)
+                    Image.fromarray(img).save(root / fname, quality=80)
                 pose_xyz, pose_q = ego_pose((ts - T0_US) * 1e-6, ego_speed, yaw_rate)
                 _add_sd(
                     t,
