@@ -225,3 +225,16 @@ def test_normaliser_is_averaged_across_two_gloo_processes():
         )
         single = SetCriterion()(outputs, targets)["loss_bbox"].item()  # normalised by n_local
         assert results[rank] == pytest.approx(single * n_local / 2.0, rel=1e-6)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_same_losses_and_matches_on_cuda():
+    outputs, targets = make_outputs(num_layers=2), make_targets([3, 0])
+    cpu = SetCriterion()(outputs, targets)
+    dev = {k: v.detach().cuda().requires_grad_() for k, v in outputs.items()}
+    cuda_targets = [{k: v.cuda() for k, v in t.items()} for t in targets]
+    gpu = SetCriterion().cuda()(dev, cuda_targets)
+    gpu["loss"].backward()
+    for k in cpu:
+        assert gpu[k].device.type == "cuda"
+        assert gpu[k].item() == pytest.approx(cpu[k].item(), rel=1e-4)
