@@ -1,6 +1,6 @@
 """Run the official nuscenes-devkit 1.2.0 metric on GT.json cases (run with the devkit venv).
 
-Usage: python tests/devkit_eval_gtjson.py MANIFEST.json
+Usage: python tests/devkit_eval_gtjson.py MANIFEST.json [--time-json]
 MANIFEST: [{"gt": GT.json, "results": submission.json, "out": dir}, ...]. For each case this
 builds the devkit's EvalBoxes from the GT.json, gives the devkit a stand-in database that holds
 only what it reads there (each sample's key-frame LIDAR_TOP ego pose and its bicycle-rack
@@ -8,7 +8,8 @@ annotations), and then runs DetectionEval's own steps: load_prediction (or
 load_prediction_of_sample_tokens for a custom split), add_center_dist, filter_eval_boxes,
 DetectionEval.evaluate (accumulate, calc_ap, calc_tp, DetectionMetrics) and the serialization
 of DetectionEval.main. Writes metrics_summary.json, metrics_details.json, or crash.txt when the
-devkit raises. Prints the total evaluation seconds measured inside this process.
+devkit raises. Prints the total seconds of those steps measured inside this process (devkit_seconds, reading
+the files included) and, with --time-json, of a bare json.load of the same files.
 This script must not import msf3d_minimal.
 """
 
@@ -88,11 +89,22 @@ def run_case(gt_path, results_path, out_dir):
     return seconds
 
 
+def json_seconds(case) -> float:
+    """Seconds of a bare json.load of the case's two files (to report in-memory timings)."""
+    start = time.time()
+    for key in ("gt", "results"):
+        with open(case[key]) as f:
+            json.load(f)
+    return time.time() - start
+
+
 def main():
     with open(sys.argv[1]) as f:
         cases = json.load(f)
-    total = 0.0
+    total, parse = 0.0, 0.0
     for case in cases:
+        if "--time-json" in sys.argv:
+            parse += json_seconds(case)
         try:
             total += run_case(case["gt"], case["results"], case["out"])
         except Exception as e:  # the devkit's own failure, recorded for the test to check
@@ -100,6 +112,7 @@ def main():
             with open(os.path.join(case["out"], "crash.txt"), "w") as f:
                 f.write(f"{type(e).__name__}: {e}")
     print(f"devkit_seconds {total:.6f}")
+    print(f"devkit_json_seconds {parse:.6f}")
 
 
 if __name__ == "__main__":

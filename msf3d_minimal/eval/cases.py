@@ -66,10 +66,12 @@ def random_case(
     classes: tuple | None = None,
     custom_split: bool = False,
     score_decimals: int | None = 1,
+    exact_false_positives: bool = False,
 ) -> tuple[dict, dict]:
     """A random (GT.json dict, submission dict). ``classes`` limits the GT classes (others then
     have no GT but may have predictions); ``score_decimals`` rounds scores (ties); with
-    ``custom_split`` the submission has extra tokens and a shuffled order."""
+    ``custom_split`` the submission has extra tokens and a shuffled order;
+    ``exact_false_positives``: exactly ``false_positives`` per sample, else 0 to that many."""
     rng = np.random.default_rng(seed)
     gt_classes = (
         list(classes) if classes is not None else list(rng.choice(CLASSES, 7, replace=False))
@@ -122,7 +124,10 @@ def random_case(
                 gts.append(_box(tok, xyz, MEAN_SIZE[name], 0.3, [0.0, 0.0], name,
                                 "cycle.without_rider", num_pts=5, detection_score=-1.0))  # fmt: skip
                 pr.append((xyz, MEAN_SIZE[name], 0.2, [0.1, 0.0], name, "cycle.without_rider"))
-        for _ in range(int(rng.integers(0, false_positives + 1))):
+        n_fp = (
+            false_positives if exact_false_positives else int(rng.integers(0, false_positives + 1))
+        )
+        for _ in range(n_fp):
             name = str(rng.choice(CLASSES))
             off = rng.uniform(-55, 55, 2)
             pr.append(([ego[0] + off[0], ego[1] + off[1], 0.0], MEAN_SIZE[name],

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,6 +128,44 @@ def _column(boxes: list, key: str, width: int, where: str, dtype=np.float64) -> 
     raise ValueError(f"{where}: field '{key}' could not be read")
 
 
+_GEOMETRY = ("translation", "size", "rotation", "velocity")
+_WIDTHS = (3, 3, 4, 2)
+_get_geometry = operator.itemgetter(*_GEOMETRY)
+
+
+def _geometry(boxes: list, where: str) -> np.ndarray:
+    """[N, 12] float64 of translation, size, rotation, velocity: one flat list, one array
+    (several times faster than one array per field); the slow path names the bad box."""
+    try:
+        fields = [_get_geometry(b) for b in boxes]
+        lens = [len(c) for f in fields for c in f]
+        flat = np.array([x for f in fields for c in f for x in c])
+        if lens == list(_WIDTHS) * len(boxes) and flat.dtype.kind in "fi":
+            return flat.astype(np.float64).reshape(len(boxes), 12)
+    except (KeyError, TypeError, ValueError):
+        pass
+    for key, width in zip(_GEOMETRY, _WIDTHS):
+        _column(boxes, key, width, where)  # raises with the first bad box named
+    raise ValueError(f"{where}: translation/size/rotation/velocity must be numbers")
+
+
+def _lookup(boxes, key, index, where, tokens, sample, allowed) -> np.ndarray:
+    """int64 [N] codes of a name field; a clear error on a missing or unknown name."""
+    try:
+        return np.array([index[b[key]] for b in boxes], dtype=np.int64)
+    except (KeyError, TypeError):
+        pass
+    for i, b in enumerate(boxes):
+        if not isinstance(b, dict) or key not in b:
+            raise ValueError(f"{where}: box {i} of sample {tokens[sample[i]]} misses '{key}'")
+        if not isinstance(b[key], str) or b[key] not in index:
+            raise ValueError(
+                f"{where}: box {i} of sample {tokens[sample[i]]} has unknown {key} {b[key]!r}; "
+                f"expected one of {allowed}"
+            )
+    raise AssertionError("unreachable")
+
+
 def _check_finite(arr: np.ndarray, key: str, where: str, tokens: list, sample: np.ndarray):
     bad = ~np.isfinite(arr).reshape(len(arr), -1).all(1)
     if bad.any():
@@ -161,39 +200,22 @@ def boxes_from_results(
     boxes = [b for lst in lists for b in lst]
     sample = np.repeat(np.arange(len(tokens), dtype=np.int64), counts)
     n = len(boxes)
-    names = _column(boxes, "detection_name", 0, where, dtype=object) if n else np.zeros(0, object)
-    attrs = _column(boxes, "attribute_name", 0, where, dtype=object) if n else np.zeros(0, object)
-    stoks = _column(boxes, "sample_token", 0, where, dtype=object) if n else np.zeros(0, object)
+    label = _lookup(boxes, "detection_name", _CLASS_INDEX, where, tokens, sample, list(CLASSES))
+    attr = _lookup(boxes, "attribute_name", _ATTR_INDEX, where, tokens, sample, ["", *ATTRIBUTES])
     try:
-        label = np.array([_CLASS_INDEX[x] for x in names], dtype=np.int64)
+        stoks = [b["sample_token"] for b in boxes]
     except (KeyError, TypeError):
-        i = next(i for i, x in enumerate(names) if x not in _CLASS_INDEX)
+        _column(boxes, "sample_token", 0, where, dtype=object)  # raises with the box named
+        raise
+    expected = [t for t, c in zip(tokens, counts.tolist()) for _ in range(c)]
+    if stoks != expected:
+        i = next(i for i, (a, b) in enumerate(zip(stoks, expected)) if a != b)
         raise ValueError(
-            f"{where}: box {i} of sample {tokens[sample[i]]} has unknown detection_name "
-            f"{names[i]!r}; expected one of {list(CLASSES)}"
-        ) from None
-    try:
-        attr = np.array([_ATTR_INDEX[x] for x in attrs], dtype=np.int64)
-    except (KeyError, TypeError):
-        i = next(i for i, x in enumerate(attrs) if x not in _ATTR_INDEX)
-        raise ValueError(
-            f"{where}: box {i} of sample {tokens[sample[i]]} has unknown attribute_name "
-            f"{attrs[i]!r}; expected '' or one of {list(ATTRIBUTES)}"
-        ) from None
-    tok_arr = np.asarray(tokens, dtype=object)
-    wrong = stoks != tok_arr[sample] if n else np.zeros(0, bool)
-    if np.any(wrong):
-        i = int(np.argmax(wrong))
-        raise ValueError(
-            f"{where}: box {i} is listed under sample {tokens[sample[i]]} but its sample_token "
+            f"{where}: box {i} is listed under sample {expected[i]} but its sample_token "
             f"is {stoks[i]!r}"
         )
-
-    def col(key, width):
-        return _column(boxes, key, width, where) if n else np.zeros((0, width))
-
-    translation, size, rotation = col("translation", 3), col("size", 3), col("rotation", 4)
-    velocity = col("velocity", 2)
+    geo = _geometry(boxes, where)  # (N, 12): translation, size, rotation, velocity
+    translation, size, rotation, velocity = geo[:, 0:3], geo[:, 3:6], geo[:, 6:10], geo[:, 10:12]
     for key, arr in (("translation", translation), ("size", size), ("rotation", rotation)):
         _check_finite(arr, key, where, tokens, sample)
     if np.any(size <= 0):
