@@ -1,0 +1,128 @@
+"""Benchmark: the paper's ResNet-50 + FPN image branch on 6 views, with and without DCNv2.
+
+Measures images per second (inference, eval mode, no grad) and peak memory of
+`CameraBranch` with the ``paper_voxel_r50`` camera config (caffe-style ResNet-50, FPN from
+stride 8 with an extra conv level, BN + ReLU) on a batch of 1 x 6 x 3 x 256 x 448, once with
+DCNv2 in stages 3-4 (the paper) and once with plain convs, and prints the DCN / plain ratios.
+
+Each variant runs in a fresh subprocess so that its peak memory is its own: on CPU the peak
+is the process's max RSS minus its RSS after the model and input were built (what the
+forward passes add: activations, the DCN columns, allocator caches); on CUDA it is ``torch.cuda.max_memory_allocated``. Timings on a shared
+machine are noisy; the ratio, measured in the same run, is the number to read.
+
+    python tests/benchmarks/bench_image_backbone.py [--quick] [--threads 2] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+
+def _rss_bytes() -> int:
+    """Current resident set size (Linux /proc; elsewhere the max RSS so far)."""
+    try:
+        with open("/proc/self/statm") as f:
+            import os
+
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return _max_rss_bytes()
+
+
+def _max_rss_bytes() -> int:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r if sys.platform == "darwin" else r * 1024  # bytes on macOS, KiB on Linux
+
+
+def child(args) -> None:
+    import torch
+
+    from msf3d_minimal.config import preset
+    from msf3d_minimal.models.camera_branch import CameraBranch
+    from msf3d_minimal.utils import seed_everything
+
+    torch.set_num_threads(args.threads)
+    seed_everything(0)
+    cfg = preset("paper_voxel_r50")
+    if not args.dcn:
+        cfg.camera.dcn_stages = (False, False, False, False)
+    dev = torch.device(args.device)
+    model = CameraBranch(cfg).to(dev).eval()
+    images = torch.randint(0, 256, (1, args.views, 3, args.height, args.width), dtype=torch.uint8)
+    images = images.to(dev)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    base = _rss_bytes()  # model and input built, no activations yet
+    with torch.no_grad():
+        model(images)  # warm-up (allocator, kernels); its peak is the forward's peak
+        sync()
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            feats, _ = model(images)
+            sync()
+            times.append(time.perf_counter() - t0)
+    peak = torch.cuda.max_memory_allocated() if dev.type == "cuda" else _max_rss_bytes() - base
+    params = sum(p.numel() for p in model.parameters())
+    print(json.dumps(dict(t=min(times), peak=peak, params=params, levels=len(feats))))
+
+
+def run_variant(args, dcn: bool) -> dict:
+    cmd = [sys.executable, __file__, "--child", "--threads", str(args.threads)]
+    cmd += ["--device", args.device, "--views", str(args.views), "--repeats", str(args.repeats)]
+    cmd += ["--height", str(args.height), "--width", str(args.width)]
+    cmd += ["--dcn"] if dcn else []
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmark child failed:\n{proc.stdout}\n{proc.stderr}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small images, one repeat (CI)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (2; quick: 1)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--views", type=int, default=6)
+    p.add_argument("--height", type=int, default=256)
+    p.add_argument("--width", type=int, default=448)
+    p.add_argument("--repeats", type=int, default=3, help="timed passes (the best is kept)")
+    p.add_argument("--dcn", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        return child(args)
+    if args.quick:
+        args.views, args.height, args.width, args.repeats = 2, 64, 128, 2
+    if args.threads is None:
+        # quick mode runs inside the test suite, beside other jobs: two threads on two busy
+        # cores spin against each other (10x slower and more), one thread does not
+        args.threads = 1 if args.quick else 2
+
+    plain = run_variant(args, dcn=False)
+    dcn = run_variant(args, dcn=True)
+    n = args.views
+    print(
+        f"ResNet-50 + FPN (paper_voxel_r50 camera config), 1 x {n} x 3 x {args.height} x "
+        f"{args.width}, {args.device}, {args.threads} threads, best of {args.repeats}\n"
+    )
+    print(
+        "| variant | params | ms / pass | images / s | peak memory (MiB) | time ratio | memory ratio |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, r in (("plain convs", plain), ("DCNv2 in stages 3-4", dcn)):
+        print(
+            f"| {name} | {r['params']:,} | {1e3 * r['t']:.0f} | {n / r['t']:.2f} | "
+            f"{r['peak'] / 2**20:.0f} | {r['t'] / plain['t']:.2f} | "
+            f"{r['peak'] / max(plain['peak'], 1):.2f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
