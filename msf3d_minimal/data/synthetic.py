@@ -1,0 +1,299 @@
+"""Synthetic nuScenes-format datasets: street scenes seen by a nuScenes-like sensor rig.
+
+    python -m msf3d_minimal.data.synthetic --out DIR --scenes N --samples-per-scene K --seed S
+        [--image-size W H] [--sweeps N] [--version NAME] [--val-scenes N] [--tables-only]
+        [--low-res] [--jpeg-quality Q]
+
+writes ``DIR/{version}/`` (the 13 tables + splits.json), ``DIR/splits.json``, ``DIR/maps/``,
+``DIR/samples/{CHANNEL}/`` (key frames: 6 JPEGs and one ``.pcd.bin`` per sample) and
+``DIR/sweeps/LIDAR_TOP/`` (the N LiDAR sweeps before each key frame), loadable with the
+official devkit's ``NuScenes(version, dataroot)``.
+
+How it imitates nuScenes (modules: `synthetic_layout` scene, `synthetic_lidar` LiDAR,
+`synthetic_camera` cameras, `synthetic_tables` tables):
+1. A street scene (road, lanes, sidewalks, buildings) with objects of the 10 classes, some
+   moving; the ego drives along its lane.
+2. LIDAR_TOP at 20 Hz (HDL-32E pattern, the reference calibration); key frames (samples) at
+   2 Hz, every 10th sweep. Time t = 0.05 j for sweep j; key frame k is sweep 10 (k + 1).
+3. Each camera fires when the spinning beam passes its optical axis: t_cam = t_lidar +
+   fraction * 50 ms (the sweep starts at the ego's rear and turns clockwise), with its own
+   ego pose record, as in nuScenes.
+4. Annotations at key frames for objects within `ANNOTATION_RANGE` of the ego:
+   num_lidar_pts = returns of the key-frame sweep on the object; visibility from the fraction
+   of the object's pixels not hidden by anything, over the 6 cameras, rendered at `VIS_SIZE`
+   (fixed, so the tables do not depend on the image size or the mode).
+Modes: ``--tables-only`` writes no sensor files (it still casts the key-frame sweeps and the
+visibility renders: the tables are the ones a full run writes); ``--low-res`` renders
+400 x 225 images (unless --image-size says otherwise) for large training sets.
+Departures from nuScenes: no radar (num_radar_pts = 0), no camera sweeps (cameras only at
+key frames), flat ground, box-shaped objects; see the module docstrings.
+Everything is deterministic given the seed (byte-identical files).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from msf3d_minimal.constants import CAMERAS, LIDAR
+from msf3d_minimal.data.calibration import NUSCENES_CALIBRATION, NUSCENES_IMAGE_SIZE
+from msf3d_minimal.data.synthetic_camera import render
+from msf3d_minimal.data.synthetic_layout import KEYFRAME_DT, SWEEP_DT, Scene, sample_scene
+from msf3d_minimal.data.synthetic_lidar import cast_sweep, ego_matrix, lidar2ego_matrix
+from msf3d_minimal.data.synthetic_tables import (
+    build_tables,
+    visibility_token,
+    write_map_png,
+    write_tables,
+)
+from msf3d_minimal.geometry import yaw_to_quat
+from msf3d_minimal.utils import atomic_write_bytes
+
+ANNOTATION_RANGE = 80.0  # m: objects farther from the ego at a key frame are not annotated
+VIS_SIZE = (400, 225)  # (W, H) of the instance renders that decide visibility
+LOW_RES_SIZE = (400, 225)
+SWEEPS_PER_KEYFRAME = round(KEYFRAME_DT / SWEEP_DT)  # 10
+MAP_MARGIN = 20.0  # m of map around the scene
+
+
+def fire_fraction(cam2ego: np.ndarray) -> float:
+    """Fraction of the 50 ms sweep at which the beam (starting at the ego's rear, turning
+    clockwise) passes the camera's optical axis."""
+    axis = cam2ego[:3, 2]
+    az = np.arctan2(axis[1], axis[0])
+    return float(((np.pi - az) % (2 * np.pi)) / (2 * np.pi))
+
+
+def scaled_intrinsic(K, width: int, height: int) -> np.ndarray:
+    """Intrinsics of the 1600 x 900 reference scaled to a width x height image."""
+    sx, sy = width / NUSCENES_IMAGE_SIZE[0], height / NUSCENES_IMAGE_SIZE[1]
+    return np.diag([sx, sy, 1.0]) @ np.asarray(K, float)
+
+
+class SceneGenerator:
+    """One synthetic scene and its sensors; `generate` writes many of them to disk.
+
+    ``scene_index`` and ``seed`` fix everything; sensors can be queried in any order (each
+    sweep has its own random stream), which is what makes tables-only runs agree with full
+    runs.
+    """
+
+    def __init__(self, seed: int, scene_index: int, samples_per_scene: int):
+        self.seed, self.index, self.num_samples = seed, scene_index, samples_per_scene
+        rng = np.random.default_rng([seed, scene_index, 0])
+        duration = KEYFRAME_DT * (samples_per_scene + 1)
+        self.scene: Scene = sample_scene(rng, duration)
+        self._place_in_map()
+        self.lidar2ego = lidar2ego_matrix(NUSCENES_CALIBRATION[LIDAR])
+        self.cam2ego = {c: lidar2ego_matrix(NUSCENES_CALIBRATION[c]) for c in CAMERAS}
+        self.base_us = 1_533_000_000_000_000 + (seed % 1000) * 10**10 + scene_index * 10**8
+
+    def _place_in_map(self):
+        """Shift the street so that everything lies in positive global xy (map pixels)."""
+        sc = self.scene
+        s = np.linspace(sc.buildings[:, 0].min() - 30, sc.buildings[:, 0].max() + 30, 200)
+        half = sc.road.half + sc.road.sidewalk + 20
+        x, y, _ = sc.road.to_global(np.r_[s, s], np.r_[np.full(200, half), np.full(200, -half)])
+        sc.road.p0 = sc.road.p0 - np.array([x.min(), y.min()]) + MAP_MARGIN
+        self.map_extent = (x.max() - x.min() + 2 * MAP_MARGIN, y.max() - y.min() + 2 * MAP_MARGIN)
+        self.s_range = (s[0], s[-1])
+
+    # -- time ---------------------------------------------------------------------------------
+    def key_sweep(self, k: int) -> int:
+        return SWEEPS_PER_KEYFRAME * (k + 1)
+
+    def timestamp(self, t: float) -> int:
+        return self.base_us + int(round(t * 1e6))
+
+    def camera_time(self, k: int, cam: str) -> float:
+        return self.key_sweep(k) * SWEEP_DT + fire_fraction(self.cam2ego[cam]) * SWEEP_DT
+
+    # -- sensors ------------------------------------------------------------------------------
+    def lidar(self, j: int) -> dict:
+        """Sweep j (time 0.05 j): see `synthetic_lidar.cast_sweep`."""
+        rng = np.random.default_rng([self.seed, self.index, 1, j])
+        return cast_sweep(self.scene, j * SWEEP_DT, self.lidar2ego, rng)
+
+    def camera(self, k: int, cam: str, width: int, height: int, shade: bool = True) -> dict:
+        """Camera ``cam`` at key frame k: `synthetic_camera.render` output plus ``K`` [3, 3],
+        ``time`` (scene s) and ``ego2global`` [4, 4] at that time."""
+        t = self.camera_time(k, cam)
+        K = scaled_intrinsic(NUSCENES_CALIBRATION[cam]["camera_intrinsic"], width, height)
+        out = render(self.scene, t, self.cam2ego[cam], K, width, height, shade)
+        return dict(out, K=K, time=t, ego2global=ego_matrix(self.scene, t))
+
+    def visibility(self, k: int) -> np.ndarray:
+        """Visible fraction of every object over the 6 cameras at key frame k (0 if unseen)."""
+        vis = unocc = 0
+        for cam in CAMERAS:
+            r = self.camera(k, cam, *VIS_SIZE, shade=False)
+            vis, unocc = vis + r["visible"], unocc + r["unoccluded"]
+        return np.where(unocc > 0, vis / np.maximum(unocc, 1), 0.0)
+
+    def ego_record(self, t: float) -> tuple[list, list]:
+        x, y, yaw = self.scene.ego_pose(t)
+        return [float(x), float(y), 0.0], [float(q) for q in yaw_to_quat(float(yaw))]
+
+    def annotations(self, k: int, hits: np.ndarray) -> list[dict]:
+        """Annotation records of key frame k (objects within range of the ego)."""
+        t = self.key_sweep(k) * SWEEP_DT
+        boxes = self.scene.object_boxes(t)
+        ex, ey, _ = self.scene.ego_pose(t)
+        in_range = np.hypot(boxes[:, 0] - ex, boxes[:, 1] - ey) < ANNOTATION_RANGE
+        n_pts = np.bincount(hits[hits >= 0], minlength=len(boxes))
+        vis = self.visibility(k)
+        o = self.scene.objects
+        anns = []
+        for i in np.flatnonzero(in_range):
+            anns.append(dict(object=int(i), category=o.category[i], translation=boxes[i, :3],
+                             size=boxes[i, 3:6], rotation=yaw_to_quat(boxes[i, 6]),
+                             attribute=o.attribute[i], visibility=visibility_token(vis[i]),
+                             num_lidar_pts=int(n_pts[i])))  # fmt: skip
+        return anns
+
+
+def _jpeg(image: np.ndarray, quality: int) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def _calibration(width: int, height: int) -> dict:
+    calib = {}
+    for ch in (*CAMERAS, LIDAR):
+        c = dict(NUSCENES_CALIBRATION[ch])
+        if ch != LIDAR:
+            c["camera_intrinsic"] = scaled_intrinsic(c["camera_intrinsic"], width, height).tolist()
+        calib[ch] = c
+    return calib
+
+
+def generate_scene(gen: SceneGenerator, out: Path, name: str, image_size, sweeps: int,
+                   tables_only: bool, jpeg_quality: int) -> dict:  # fmt: skip
+    """Render/cast one scene, write its sensor files, return its record for the tables."""
+    W, H = image_size
+    log = f"synthetic-{gen.seed}-{gen.index:04d}"
+    map_file = f"maps/{log}.png"
+    write_map_png(out / map_file, gen.scene.road, gen.s_range, gen.map_extent)
+    samples = []
+    for k in range(gen.num_samples):
+        j_key = gen.key_sweep(k)
+        data = {LIDAR: []}
+        for j in range(j_key - sweeps, j_key + 1):  # earlier sweeps first, the key frame last
+            key = j == j_key
+            t = j * SWEEP_DT
+            ts = gen.timestamp(t)
+            folder = "samples" if key else "sweeps"
+            fname = f"{folder}/{LIDAR}/{log}__{LIDAR}__{ts}.pcd.bin"
+            if key or not tables_only:
+                sweep = gen.lidar(j)
+                if key:
+                    hits = sweep["hit"]
+                if not tables_only:
+                    atomic_write_bytes(out / fname, sweep["points"].astype("<f4").tobytes())
+            trans, rot = gen.ego_record(t)
+            data[LIDAR].append(dict(timestamp=ts, filename=fname, width=0, height=0,
+                                    is_key_frame=key, ego_translation=trans, ego_rotation=rot))  # fmt: skip
+        for cam in CAMERAS:
+            t = gen.camera_time(k, cam)
+            ts = gen.timestamp(t)
+            fname = f"samples/{cam}/{log}__{cam}__{ts}.jpg"
+            if not tables_only:
+                img = gen.camera(k, cam, W, H)["image"]
+                atomic_write_bytes(out / fname, _jpeg(img, jpeg_quality))
+            trans, rot = gen.ego_record(t)
+            data[cam] = [dict(timestamp=ts, filename=fname, width=W, height=H, is_key_frame=True,
+                              ego_translation=trans, ego_rotation=rot)]  # fmt: skip
+        samples.append(dict(timestamp=gen.timestamp(j_key * SWEEP_DT), data=data,
+                            anns=gen.annotations(k, hits)))  # fmt: skip
+    _fill_instance_gaps(samples)
+    return dict(name=name, log=log, location="synthetic-city", map_file=map_file,
+                date="2026-01-01", calibration=_calibration(W, H), samples=samples)  # fmt: skip
+
+
+def _fill_instance_gaps(samples: list[dict]) -> None:
+    """nuScenes instances are tracked without gaps: an object annotated at key frames a and
+    b is annotated at every key frame between them (with the data of that frame). Objects
+    never leave and re-enter the range in practice; this keeps the chains gap-free anyway."""
+    seen = [{a["object"] for a in s["anns"]} for s in samples]
+    for k in range(1, len(samples) - 1):
+        missing = set.union(*seen[:k]) & set.union(*seen[k + 1 :]) - seen[k]
+        if missing:
+            raise RuntimeError(f"instance(s) {sorted(missing)} leave and re-enter the range")
+
+
+def generate(out, scenes: int = 2, samples_per_scene: int = 4, seed: int = 0,
+             image_size=None, sweeps: int = 9, version: str = "v1.0-synthetic",
+             val_scenes: int | None = None, tables_only: bool = False, low_res: bool = False,
+             jpeg_quality: int = 90, progress: bool = False) -> dict:  # fmt: skip
+    """Write a synthetic nuScenes-format dataset to ``out``; returns the tables (dict)."""
+    if scenes < 1 or samples_per_scene < 1:
+        raise ValueError(f"need at least 1 scene and 1 sample, got {scenes=}, {samples_per_scene=}")
+    if not 0 <= sweeps < SWEEPS_PER_KEYFRAME:
+        raise ValueError(f"--sweeps must be in 0..{SWEEPS_PER_KEYFRAME - 1}, got {sweeps}")
+    if val_scenes is None:
+        val_scenes = 1 if scenes > 1 else 0
+    if not 0 <= val_scenes <= scenes:
+        raise ValueError(f"--val-scenes must be in 0..{scenes}, got {val_scenes}")
+    if image_size is None:
+        image_size = LOW_RES_SIZE if low_res else NUSCENES_IMAGE_SIZE
+    W, H = (int(v) for v in image_size)
+    if W < 16 or H < 16:
+        raise ValueError(f"--image-size must be at least 16 x 16, got {W} x {H}")
+    out = Path(out)
+    records = []
+    for i in range(scenes):
+        t0 = time.time()
+        gen = SceneGenerator(seed, i, samples_per_scene)
+        name = f"synthetic-{seed:04d}-{i:04d}"
+        records.append(generate_scene(gen, out, name, (W, H), sweeps, tables_only, jpeg_quality))
+        if progress:
+            print(f"scene {i + 1}/{scenes} {name}: {time.time() - t0:.1f} s", file=sys.stderr)
+    tables = build_tables(records, seed=seed)
+    names = [r["name"] for r in records]
+    splits = {"train": names[: scenes - val_scenes], "val": names[scenes - val_scenes :]}
+    write_tables(out, version, tables, splits)
+    return tables
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m msf3d_minimal.data.synthetic",
+                                description=__doc__.split("\n\n")[0])  # fmt: skip
+    p.add_argument("--out", required=True, help="dataroot to write")
+    p.add_argument("--scenes", type=int, default=2)
+    p.add_argument("--samples-per-scene", type=int, default=4, help="key frames per scene")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("W", "H"),
+        default=None,
+        help="image width and height (default 1600 900; 400 225 with --low-res)",
+    )
+    p.add_argument("--sweeps", type=int, default=9, help="LiDAR sweeps stored per key frame")
+    p.add_argument("--version", default="v1.0-synthetic")
+    p.add_argument("--val-scenes", type=int, default=None, help="scenes in the val split")
+    p.add_argument("--tables-only", action="store_true", help="write no sensor files")
+    p.add_argument("--low-res", action="store_true", help="400 x 225 images (fast)")
+    p.add_argument("--jpeg-quality", type=int, default=90)
+    a = p.parse_args(argv)
+    try:
+        tables = generate(a.out, a.scenes, a.samples_per_scene, a.seed, a.image_size, a.sweeps,
+                          a.version, a.val_scenes, a.tables_only, a.low_res, a.jpeg_quality,
+                          progress=True)  # fmt: skip
+    except ValueError as err:
+        p.error(str(err))
+    print(f"wrote {len(tables['scene'])} scenes, {len(tables['sample'])} samples, "
+          f"{len(tables['sample_annotation'])} annotations to {a.out}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

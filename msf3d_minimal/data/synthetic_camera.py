@@ -1,0 +1,149 @@
+"""Synthetic pinhole cameras: render a scene into an RGB image and an instance-ID buffer.
+
+Every pixel's ray (through the pixel center, u + 0.5, v + 0.5, as nuScenes' projection
+u = f x / z + c implies) first meets the flat ground or the sky; then every box (buildings and
+objects) is ray-tested only inside its projected bounding rectangle (screen-space culling) and
+wins the pixels where it is nearer than the depth buffer. The ray parameter of a camera-frame
+direction (x, y, 1) equals the camera depth z, so the depth buffer is z-depth.
+
+Appearance: ground with lane markings, zebra crossing and sidewalk joints, a sky gradient,
+facades with windows, objects with per-class patterns (`synthetic_raycast.surface`), Lambert
+shading from a per-scene sun, and distance haze. Departures from a real camera: no lens
+distortion (nuScenes images are undistorted too), no motion blur, no anti-aliasing, no
+shadows.
+
+The instance buffer holds ``object index + 1`` (0 = ground, sky or building); it is returned,
+never written to the dataset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from msf3d_minimal.data.synthetic_layout import Scene
+from msf3d_minimal.data.synthetic_lidar import ego_matrix
+from msf3d_minimal.data.synthetic_raycast import (
+    building_surface,
+    ground_color,
+    ray_box_single,
+    surface,
+)
+
+NEAR = 0.05  # near plane (m) for clipping boxes that straddle the camera plane
+HAZE = 350.0  # haze distance (m)
+SKY_TOP, SKY_HORIZON = np.float32([0.35, 0.55, 0.85]), np.float32([0.78, 0.84, 0.9])
+_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
+                   [0, 4], [1, 5], [2, 6], [3, 7]])  # fmt: skip
+
+
+def box_corners_np(boxes: np.ndarray) -> np.ndarray:
+    """(B, 7) boxes -> (B, 8, 3) corners: top face 0-3, bottom face 4-7."""
+    sx = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5
+    sy = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * 0.5
+    sz = np.array([1, 1, 1, 1, -1, -1, -1, -1]) * 0.5
+    lx, ly, lz = sx * boxes[:, 4:5], sy * boxes[:, 3:4], sz * boxes[:, 5:6]
+    c, s = np.cos(boxes[:, 6:7]), np.sin(boxes[:, 6:7])
+    return np.stack([boxes[:, :1] + c * lx - s * ly, boxes[:, 1:2] + s * lx + c * ly,
+                     boxes[:, 2:3] + lz], -1)  # fmt: skip
+
+
+def clipped_projection(corners_cam: np.ndarray, K: np.ndarray):
+    """Pixel coordinates of a box's outline: the 8 corners (camera frame [8, 3]) clipped to
+    the near plane, projected. Returns [M, 2] (M = 0 when the box is behind the camera)."""
+    front = corners_cam[:, 2] > NEAR
+    if not front.any():
+        return np.zeros((0, 2))
+    pts = [corners_cam[front]]
+    a, b = corners_cam[_EDGES[:, 0]], corners_cam[_EDGES[:, 1]]
+    cross = (a[:, 2] > NEAR) != (b[:, 2] > NEAR)
+    if cross.any():
+        w = (NEAR - a[cross, 2]) / (b[cross, 2] - a[cross, 2])
+        pts.append(a[cross] + w[:, None] * (b[cross] - a[cross]))
+    p = np.concatenate(pts) @ K.T
+    return p[:, :2] / p[:, 2:3]
+
+
+def render(scene: Scene, t: float, cam2ego: np.ndarray, K: np.ndarray, width: int, height: int,
+           shade: bool = True):  # fmt: skip
+    """Render camera (cam2ego [4, 4], intrinsics K [3, 3] for this size) at scene time t.
+
+    Returns dict: ``image`` uint8 [H, W, 3] RGB (None without ``shade``), ``ids`` int32
+    [H, W] (object index + 1, 0 = none), ``visible`` int64 [N] pixels of each object in the
+    final image, ``unoccluded`` int64 [N] pixels each object would cover alone.
+    """
+    cam2global = ego_matrix(scene, t) @ cam2ego
+    R, o = cam2global[:3, :3].astype(np.float32), cam2global[:3, 3]
+    Kinv = np.linalg.inv(K)
+    u = (np.arange(width, dtype=np.float32) + 0.5) * Kinv[0, 0] + Kinv[0, 2]  # (W,)
+    v = (np.arange(height, dtype=np.float32) + 0.5) * Kinv[1, 1] + Kinv[1, 2]  # (H,)
+    dirs = np.empty((height, width, 3), np.float32)  # global ray directions, camera z = 1
+    for k in range(3):
+        dirs[..., k] = u[None, :] * R[k, 0] + v[:, None] * R[k, 1] + R[k, 2]
+
+    # 1. Ground (z = 0) depth; sky is infinitely far. Their colours are computed at the end,
+    #    only for the pixels no box covers.
+    dz = dirs[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(dz < -1e-6, np.float32(-o[2]) / dz, np.float32(np.inf))
+    ids = np.zeros((height, width), np.int32)
+    painted = np.zeros((height, width), bool)
+    image = np.empty((height, width, 3), np.float32) if shade else None
+
+    # 2. Boxes, each tested only inside its projected rectangle.
+    obj = scene.object_boxes(t)
+    boxes = np.concatenate([obj, scene.building_boxes()], 0)
+    n_obj = len(obj)
+    corners = box_corners_np(boxes)  # (B, 8, 3)
+    cam = (corners - cam2global[:3, 3]) @ cam2global[:3, :3]  # global -> camera frame
+    unoccluded = np.zeros(n_obj, np.int64)
+    reach = np.linalg.norm(boxes[:, :3] - o, axis=1) - 0.5 * np.linalg.norm(boxes[:, 3:6], axis=1)
+    for b in np.argsort(reach, kind="stable"):  # front to back: hidden pixels are never shaded
+        uv = clipped_projection(cam[b], K)
+        if len(uv) == 0:
+            continue
+        u0, v0 = max(0, int(np.floor(uv[:, 0].min()))), max(0, int(np.floor(uv[:, 1].min())))
+        u1 = min(width, int(np.ceil(uv[:, 0].max())) + 1)
+        v1 = min(height, int(np.ceil(uv[:, 1].max())) + 1)
+        if u1 <= u0 or v1 <= v0:
+            continue
+        h = ray_box_single(o, dirs[v0:v1, u0:u1], boxes[b])  # views: no copies
+        if b < n_obj:
+            unoccluded[b] = len(h["t"])
+        sub_depth = depth[v0:v1, u0:u1]
+        closer = h["t"] < sub_depth[h["mask"]]
+        if not closer.any():
+            continue
+        win = h["mask"].copy()
+        win[h["mask"]] = closer
+        sub_depth[win] = h["t"][closer]
+        ids[v0:v1, u0:u1][win] = b + 1 if b < n_obj else 0
+        painted[v0:v1, u0:u1] |= win
+        if shade:
+            local, axis, sign = h["local"][closer], h["axis"][closer], h["sign"][closer]
+            if b < n_obj:
+                ob = scene.objects
+                rgb, _ = surface(int(ob.cls[b]), local, ob.size[b], axis, sign, ob.color[b],
+                                 ob.color2[b])  # fmt: skip
+            else:
+                rgb, _ = building_surface(local, boxes[b, 3:6], axis,
+                                          scene.building_color[b - n_obj])  # fmt: skip
+            c, s = np.cos(boxes[b, 6]), np.sin(boxes[b, 6])
+            sun = scene.sun  # in the box frame: Lambert term of each face is one number
+            sun_local = np.array([c * sun[0] + s * sun[1], -s * sun[0] + c * sun[1], sun[2]])
+            face_light = np.clip(sign * sun_local[axis], 0, 1).astype(np.float32)
+            image[v0:v1, u0:u1][win] = rgb * (0.45 + 0.55 * face_light)[:, None]
+
+    visible = np.bincount(ids.reshape(-1), minlength=n_obj + 1)[1:].astype(np.int64)
+    if shade:
+        ground = ~painted & np.isfinite(depth)
+        gx = o[0] + dirs[..., 0][ground] * depth[ground]
+        gy = o[1] + dirs[..., 1][ground] * depth[ground]
+        image[ground] = ground_color(scene.road, gx, gy)
+        sky = ~painted & ~ground
+        elev = dirs[..., 2][sky] / np.linalg.norm(dirs[sky], axis=-1)
+        w = np.clip(elev * 3.0, 0, 1)[:, None]
+        image[sky] = SKY_HORIZON * (1 - w) + SKY_TOP * w
+        haze = 1.0 - np.exp(-np.where(np.isfinite(depth), depth, 1e9) / HAZE)
+        image = image * (1 - haze[..., None]) + SKY_HORIZON * haze[..., None]
+        image = (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
+    return dict(image=image, ids=ids, visible=visible, unoccluded=unoccluded)
