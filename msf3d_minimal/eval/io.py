@@ -167,7 +167,7 @@ def _lookup(boxes, key, index, where, tokens, sample, allowed) -> np.ndarray:
 
 
 def _check_finite(arr: np.ndarray, key: str, where: str, tokens: list, sample: np.ndarray):
-    bad = ~np.isfinite(arr).reshape(len(arr), -1).all(1)
+    bad = ~np.isfinite(arr).reshape(len(arr), -1).all(1) if len(arr) else np.zeros(0, bool)
     if bad.any():
         i = int(np.argmax(bad))
         raise ValueError(
