@@ -95,7 +95,7 @@ def voxelize(
     # 1. cell per point in float32 (the reference rule); outside points get the largest key
     cell = torch.floor((points[:, :3].float() - lo) / vs)  # (P, 3) x, y, z, float
     inside = ((cell >= 0) & (cell < gridf)).all(1)  # (P,)
-    cell = torch.where(inside[:, None], cell, 0).to(key_dtype)  # (P, 3)
+    cell = cell.to(key_dtype)  # (P, 3); rows of outside points are garbage, never read
     key = (cell[:, 2] * ny + cell[:, 1]) * nx + cell[:, 0]  # (P,) z-major linear key
     key = torch.where(inside, key, outside_key)
 
@@ -118,7 +118,7 @@ def voxelize(
 
     # 4. apply both caps and copy the kept points into their slots
     voxel_id = voxel_of_group[group_of]  # (P_in,) voxel of each sorted point
-    keep = (voxel_id < num_voxels) & (rank_in_group < max_points)
+    keep = ((voxel_id < num_voxels) & (rank_in_group < max_points)).nonzero()[:, 0]
     slot = voxel_id[keep] * max_points + rank_in_group[keep]  # flat slot in (V * max_points)
     voxels = points.new_zeros(num_voxels * max_points, C)
     voxels.index_copy_(0, slot, points.index_select(0, order[keep]))

@@ -1,0 +1,128 @@
+"""Benchmark: `SubMConv3d` forward + backward vs spconv (CPU) and vs a dense `F.conv3d`.
+
+1. ~30k active voxels of a 10-sweep cloud on the voxel configs' 41 x 1024 x 1024 grid,
+   16 -> 16 channels, 3x3x3: ours vs spconv's SubMConv3d, both forward + backward (goal:
+   ours <= 4x spconv); the rulebook build is also timed alone.
+2. The same cloud on a small 41 x 128 x 128 grid: ours vs a dense conv3d over the whole grid
+   (the full 41 x 1024 x 1024 grid is never densified: 16 channels would take 2.7 GB).
+
+One thread for all (spconv CPU may sum wrongly with several threads); spconv's CPU backward
+needs ``spconv.pytorch.ops.get_current_stream`` replaced by ``lambda: 0``. Timings on a shared
+machine are noisy; ratios are measured in the same run.
+
+    python tests/benchmarks/bench_sparse_conv.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from msf3d_minimal.ops import voxelize
+from msf3d_minimal.ops.sparse import SparseTensor, SubMConv3d, build_rulebook
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_voxelize import PC_RANGE, ten_sweep_cloud  # noqa: E402
+
+
+def median_ms(fn, reps: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
+def sites(voxel_size, max_voxels):
+    _, c, _ = voxelize(ten_sweep_cloud(), voxel_size, PC_RANGE, 10, max_voxels)
+    return torch.cat([torch.zeros(len(c), 1, dtype=torch.int32), c], 1)  # (V, 4) b, z, y, x
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (CI smoke run)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    reps = 2 if args.quick else 10
+    C = 16
+    conv = SubMConv3d(C, C, 3, bias=False)
+
+    def ours_fn(coords, shape, rulebook=None):
+        feats = torch.randn(len(coords), C, requires_grad=True)
+        x = SparseTensor(feats, coords, shape, 1)
+        if rulebook is not None:  # cached rulebook: the compute alone
+            conv.indice_key, x.rulebooks["bench"] = "bench", rulebook
+        conv(x).features.square().sum().backward()
+        conv.indice_key = None
+
+    rows = []
+    big, big_shape = sites((0.1, 0.1, 0.2), 30000), (41, 1024, 1024)
+    t_ours = median_ms(lambda: ours_fn(big, big_shape), reps)
+    x = SparseTensor(torch.zeros(len(big), C), big, big_shape, 1)
+    t_rb = median_ms(lambda: build_rulebook(x, 3, 1, 1, subm=True), reps)
+    rb = build_rulebook(x, 3, 1, 1, subm=True)
+    t_cached = median_ms(lambda: ours_fn(big, big_shape, rb), reps)
+    try:
+        import spconv.pytorch as spconv
+        import spconv.pytorch.ops as spconv_ops
+
+        spconv_ops.get_current_stream = lambda: 0  # CPU backward
+        ref = spconv.SubMConv3d(C, C, 3, bias=False, indice_key="bench")
+
+        def ref_fn():
+            feats = torch.randn(len(big), C, requires_grad=True)
+            y = ref(spconv.SparseConvTensor(feats, big, list(big_shape), 1))
+            y.features.square().sum().backward()
+
+        t_ref = median_ms(ref_fn, reps)
+        ratio = f"{t_ours / t_ref:.2f}x"
+    except ImportError:
+        t_ref, ratio = float("nan"), "n/a (spconv missing)"
+    name = f"41x1024x1024, {len(big)} active"
+    rows.append(
+        (name, "ours fwd+bwd (with rulebook)", t_ours, "spconv fwd+bwd", t_ref, ratio, "<= 4x")
+    )
+    rows.append((name, "ours rulebook only", t_rb, "", float("nan"), "", ""))
+    rows.append((name, "ours fwd+bwd (cached rulebook)", t_cached, "", float("nan"), "", ""))
+
+    small, small_shape = sites((0.8, 0.8, 0.2), 10**6), (41, 128, 128)
+    t_small = median_ms(lambda: ours_fn(small, small_shape), reps)
+    dense_conv = torch.nn.Conv3d(C, C, 3, padding=1, bias=False)
+
+    def dense_fn():
+        x = torch.randn(1, C, *small_shape, requires_grad=True)
+        F.conv3d(x, dense_conv.weight, padding=1).square().sum().backward()
+
+    t_dense = median_ms(dense_fn, reps)
+    name = f"41x128x128, {len(small)} active ({100 * len(small) / (41 * 128 * 128):.1f}%)"
+    rows.append(
+        (
+            name,
+            "ours fwd+bwd",
+            t_small,
+            "dense conv3d fwd+bwd",
+            t_dense,
+            f"{t_small / t_dense:.2f}x",
+            "",
+        )
+    )
+
+    print(f"SubM 3x3x3 conv, {C} -> {C} channels, 1 thread, median of {reps} runs\n")
+    print("| grid | ours | ours (ms) | reference | ref (ms) | ours / ref | goal |")
+    print("|---|---|---|---|---|---|---|")
+    for grid, a, ta, b, tb, r, goal in rows:
+        tb_s = "" if tb != tb else f"{tb:.1f}"
+        print(f"| {grid} | {a} | {ta:.1f} | {b} | {tb_s} | {r} | {goal} |")
+
+
+if __name__ == "__main__":
+    main()
