@@ -63,12 +63,18 @@ def _select(boxes, labels, scores, score_thresh):
     return boxes.astype(np.float64), labels
 
 
-def _legend(ax, labels, loc="upper right"):
+def _in_image(uv, img_shape):
+    h, w = img_shape
+    return (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & (uv[..., 1] < h)
+
+
+def _legend(ax, labels, loc="upper left"):
     present = sorted(set(int(i) for i in labels))
     if not present:
         return
     handles = [plt.Line2D([], [], color=CLASS_COLORS[CLASSES[i]], lw=2) for i in present]
-    ax.legend(handles, [CLASSES[i] for i in present], loc=loc, fontsize=6, framealpha=0.7)
+    names = [CLASSES[i] for i in present]
+    ax.legend(handles, names, loc=loc, fontsize=5, ncol=2, framealpha=0.6, handlelength=1)
 
 
 def plot_bev(
@@ -84,11 +90,13 @@ def plot_bev(
     max_points: int = 30000,
     ax=None,
     title: str | None = None,
+    legend: bool = True,
 ):
     """Bird's-eye view in LIDAR_TOP: points [P, >=3], GT boxes (solid), predictions (dashed).
 
     ``color_by`` is "z" (height), "time_lag" (column 4) or None; ``extent`` is pc_range
-    (x0, y0, _, x1, y1, _). Predictions below ``score_thresh`` are not drawn. Returns the axes.
+    (x0, y0, _, x1, y1, _). Predictions below ``score_thresh`` are not drawn. In nuScenes the
+    car drives along LIDAR_TOP's +y (its +x points to the right). Returns the axes.
     """
     if ax is None:
         _, ax = plt.subplots(figsize=(4, 4), dpi=72)
@@ -122,8 +130,9 @@ def plot_bev(
             _select(pred_boxes, pred_labels, pred_scores, score_thresh)[1],
         ]
     )
-    _legend(ax, labels_all)
-    ax.plot([0], [0], marker=(3, 0, -90), color="red", ms=6)  # the sensor (+x of LIDAR_TOP)
+    if legend:
+        _legend(ax, labels_all)
+    ax.plot([0], [0], "o", color="red", ms=3)  # the sensor
     ax.set_xlim(extent[0], extent[3])
     ax.set_ylim(extent[1], extent[4])
     ax.set_aspect("equal")
@@ -153,13 +162,7 @@ def draw_projected_boxes(
     drawn = 0
     for box_uv, box_d, label in zip(uv, depth, labels):
         front = box_d > min_depth
-        inside = (
-            front
-            & (box_uv[:, 0] >= 0)
-            & (box_uv[:, 0] < w)
-            & (box_uv[:, 1] >= 0)
-            & (box_uv[:, 1] < h)
-        )
+        inside = front & _in_image(box_uv, (h, w))
         if not inside.any():
             continue
         drawn += 1
@@ -180,13 +183,15 @@ def plot_cameras(
     pred_scores=None,
     score_thresh: float = 0.3,
     points=None,
+    max_points: int = 20000,
     figsize=(7.5, 3.0),
     dpi: int = 72,
 ):
     """The 6 cameras in the paper's layout with projected GT (solid) / predicted (dashed) boxes.
 
     images uint8 [6, 3, H, W] in constants.CAMERAS order, lidar2img [6, 4, 4]; optional
-    LiDAR ``points`` [P, >=3] are drawn coloured by depth. Returns the figure.
+    LiDAR ``points`` [P, >=3] (thinned to ``max_points``) are drawn coloured by depth.
+    Returns the figure.
     """
     images, lidar2img = _np(images), _np(lidar2img).astype(np.float64)
     if images.ndim != 4 or images.shape[:2] != (len(CAMERAS), 3):
@@ -195,31 +200,19 @@ def plot_cameras(
         raise ValueError(f"lidar2img must be [6, 4, 4], got shape {lidar2img.shape}")
     h, w = images.shape[2:]
     pred = _select(pred_boxes, pred_labels, pred_scores, score_thresh)
+    pts = None if points is None else _np(points)[:, :3].astype(np.float64)
+    if pts is not None and len(pts) > max_points:  # evenly thinned, deterministic
+        pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
     fig, axes = plt.subplots(2, 3, figsize=figsize, dpi=dpi)
     for r, row in enumerate(CAMERA_GRID):
         for c, cam in enumerate(row):
             ax, i = axes[r, c], CAMERAS.index(cam)
             ax.imshow(images[i].transpose(1, 2, 0))
-            if points is not None:
-                uv, depth, front = geometry.project_points(
-                    _np(points)[:, :3].astype(np.float64), lidar2img[i]
-                )
-                ok = (
-                    front
-                    & (depth > 1)
-                    & (uv[:, 0] >= 0)
-                    & (uv[:, 0] < w)
-                    & (uv[:, 1] >= 0)
-                    & (uv[:, 1] < h)
-                )
-                ax.scatter(
-                    uv[ok, 0],
-                    uv[ok, 1],
-                    s=0.5,
-                    c=np.minimum(depth[ok], 50),
-                    cmap="jet_r",
-                    linewidths=0,
-                )
+            if pts is not None:
+                uv, depth, _ = geometry.project_points(pts, lidar2img[i])
+                ok = (depth > 1) & _in_image(uv, (h, w))
+                c_depth = np.minimum(depth[ok], 50)
+                ax.scatter(uv[ok, 0], uv[ok, 1], s=0.15, c=c_depth, cmap="jet_r", linewidths=0)
             draw_projected_boxes(ax, gt_boxes, gt_labels, lidar2img[i], (h, w), "-")
             draw_projected_boxes(ax, *pred, lidar2img[i], (h, w), "--")
             ax.set_xlim(0, w)
