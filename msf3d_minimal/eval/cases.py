@@ -152,3 +152,36 @@ def random_case(
     gt = {"meta": {"split": "random", "custom_split": custom_split}, "results": results,
           "samples": samples}  # fmt: skip
     return gt, sub
+
+
+def predictions_from_gt(gt: dict, seed: int, keep: float = 0.8, false_positives: int = 5) -> dict:
+    """A submission of noisy copies of a GT.json's boxes (center, size, yaw, velocity noise,
+    some class and attribute mistakes) plus random false positives; sample order shuffled."""
+    rng = np.random.default_rng(seed)
+    results = {}
+    for tok, boxes in gt["results"].items():
+        ego = gt["samples"][tok]["ego_translation"]
+        out = []
+        for b in boxes:
+            if rng.random() > keep:
+                continue
+            name = b["detection_name"] if rng.random() > 0.05 else str(rng.choice(CLASSES))
+            xyz = (
+                np.array(b["translation"]) + np.r_[rng.normal(0, rng.choice([0.2, 0.8, 2.0]), 2), 0]
+            )
+            q = np.array(b["rotation"])
+            yaw = 2 * np.arctan2(q[3], q[0]) + rng.normal(0, 0.2)
+            vel = [0.0 if np.isnan(v) else v + rng.normal(0, 0.5) for v in b["velocity"]]
+            out.append(_box(tok, xyz, np.array(b["size"]) * rng.uniform(0.8, 1.2, 3), yaw, vel,
+                            name, str(rng.choice(ATTRS[name])),
+                            detection_score=float(np.round(rng.random(), 2))))  # fmt: skip
+        for _ in range(int(rng.integers(0, false_positives + 1))):
+            name = str(rng.choice(CLASSES))
+            off = rng.uniform(-50, 50, 2)
+            out.append(_box(tok, [ego[0] + off[0], ego[1] + off[1], 0.5], MEAN_SIZE[name],
+                            rng.uniform(-3, 3), [0.0, 0.0], name, str(rng.choice(ATTRS[name])),
+                            detection_score=float(np.round(rng.random(), 2))))  # fmt: skip
+        results[tok] = out
+    order = list(results)
+    rng.shuffle(order)
+    return {"meta": dict(META), "results": {t: results[t] for t in order}}

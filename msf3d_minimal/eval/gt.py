@@ -31,27 +31,18 @@ _VERSION_OF_SPLIT = {"train": "trainval", "val": "trainval", "train_detect": "tr
                      "test": "test"}  # fmt: skip
 
 
-def _official_scenes(split: str) -> list | None:
-    """Scene names of an official split (engineer data's splits module), None if unknown."""
-    from msf3d_minimal.data import splits as official
+def _official_scenes(split: str) -> list:
+    """Scene names of an official split (engineer data's lists of the devkit's splits)."""
+    from msf3d_minimal.data.splits import OFFICIAL_SPLITS
 
-    for name in ("official_split_scenes", "create_splits_scenes", "scenes_of_split"):
-        fn = getattr(official, name, None)
-        if callable(fn):
-            out = fn(split) if name != "create_splits_scenes" else fn().get(split)
-            return list(out) if out is not None else None
-    table = getattr(official, "SPLITS", None) or getattr(official, "OFFICIAL_SPLITS", None)
-    return list(table[split]) if table and split in table else None
+    return list(OFFICIAL_SPLITS[split])
 
 
 def split_scenes(dataroot: str | Path, version: str, split: str) -> tuple[list, bool]:
     """(scene names of the split, custom?) following the devkit's rules (see module doc)."""
     official = split in _VERSION_OF_SPLIT
     if official and version.endswith(_VERSION_OF_SPLIT[split]):
-        scenes = _official_scenes(split)
-        if scenes is None:
-            raise ValueError(f"official split {split!r}: scene list not available")
-        return scenes, False
+        return _official_scenes(split), False
     for path in (Path(dataroot) / version / "splits.json", Path(dataroot) / "splits.json"):
         if path.is_file():
             data = json.loads(path.read_text())
