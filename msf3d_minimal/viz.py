@@ -212,7 +212,7 @@ def plot_cameras(
                 uv, depth, _ = geometry.project_points(pts, lidar2img[i])
                 ok = (depth > 1) & _in_image(uv, (h, w))
                 c_depth = np.minimum(depth[ok], 50)
-                ax.scatter(uv[ok, 0], uv[ok, 1], s=0.15, c=c_depth, cmap="jet_r", linewidths=0)
+                ax.scatter(uv[ok, 0], uv[ok, 1], s=0.3, c=c_depth, cmap="jet_r", linewidths=0)
             draw_projected_boxes(ax, gt_boxes, gt_labels, lidar2img[i], (h, w), "-")
             draw_projected_boxes(ax, *pred, lidar2img[i], (h, w), "--")
             ax.set_xlim(0, w)

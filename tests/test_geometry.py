@@ -233,3 +233,21 @@ def test_project_points_broadcast_and_torch():
     boxes = np.array([[0.0, 10.0, 0.0, 2.0, 4.0, 1.5, 0.3]])
     buv, bd, bfront = g.project_boxes(boxes, M)
     assert buv.shape == (3, 1, 8, 2) and bd.shape == (3, 1, 8) and bfront.shape == (3, 1)
+
+
+def test_box_corners_quat_matches_yaw_boxes_and_keeps_tilt():
+    rng = np.random.default_rng(3)
+    boxes = np.concatenate(
+        [rng.uniform(-9, 9, (5, 3)), rng.uniform(0.5, 5, (5, 3)), rng.uniform(-3, 3, (5, 1))], 1
+    )
+    quat = g.yaw_to_quat(boxes[:, 6])
+    assert np.allclose(
+        g.box_corners_quat(boxes[:, :3], boxes[:, 3:6], quat), g.box_corners(boxes), atol=1e-12
+    )
+    # a pitched box: corners differ from the yaw-only box but keep the center and the size
+    pitched = g.rotmat_to_quat(g.quat_to_rotmat(quat) @ g.Rotation.from_euler("y", 0.1).as_matrix())
+    c = g.box_corners_quat(boxes[:, :3], boxes[:, 3:6], pitched)
+    assert np.allclose(c.mean(1), boxes[:, :3]) and not np.allclose(
+        c, g.box_corners(boxes), atol=1e-3
+    )
+    assert np.allclose(np.linalg.norm(c[:, 0] - c[:, 4], axis=1), boxes[:, 4])  # length edge
