@@ -5,15 +5,16 @@
    assignments, of `SetCriterion.match` (both), against the reference "6 separate per-layer
    matcher calls" measured in the same run; plus the full criterion forward + backward.
 2. Share of the matching in one training step of the tiny model
-   (`build_detector(preset("tiny"))`, 300 queries, batch 1, 40 GT): forward, loss, backward,
+   (`build_detector(preset("tiny"))`, 300 queries, batch 1: sample 0 of data_samples/, or
+   random tensors of the same shapes with 40 GT when it is missing): forward, loss, backward,
    AdamW step. While the camera or LiDAR branch of the package is missing, the real
    `MSF3DDETR` (its real head and decoder) runs with small stand-in branches producing
    features of the tiny shapes (a strided conv over the images, a conv over a BEV occupancy
    grid); the table says which was used. The stand-in backbones are cheaper than the real
    ones, so the share measured with them is an upper bound.
 
-Inputs are random tensors of the right shapes (timings do not depend on content, except the
-scipy solver a little). Timings on a shared CPU are noisy: compare the ratios of one run.
+Part 1 uses random tensors of the right shapes (timings hardly depend on content; the scipy
+solver a little). Timings on a shared CPU are noisy: compare the ratios of one run.
 
     python tests/benchmarks/bench_matcher.py [--quick]
 """
@@ -31,9 +32,10 @@ from msf3d_minimal.loss import HungarianMatcher, SetCriterion
 from msf3d_minimal.utils import seed_everything
 
 
-def timeit(fn, repeat: int) -> float:
-    """Median wall time of ``fn()`` in milliseconds (one warm-up call first)."""
-    fn()
+def timeit(fn, repeat: int, warmup: bool = True) -> float:
+    """Median wall time of ``fn()`` in milliseconds (after one warm-up call)."""
+    if warmup:
+        fn()
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
@@ -161,6 +163,18 @@ def build_tiny_model():
 
 
 def tiny_batch(num_gt: int = 40):
+    """(batch, description): sample 0 of data_samples/ at the tiny image scale, or a random
+    batch of the same shapes (1 sample, 20k points, ``num_gt`` boxes) when it is missing."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "data_samples"
+    versions = sorted(p.name for p in root.glob("v1.0*") if (p / "sample.json").exists())
+    if versions:
+        from msf3d_minimal.data import NuScenesDataset, collate
+
+        ds = NuScenesDataset.from_config(preset("tiny"), str(root), versions[0])
+        batch = collate([ds[0]])
+        return batch, f"data_samples/{versions[0]} sample 0 ({len(batch['gt_labels'][0])} GT)"
     g = torch.Generator().manual_seed(0)
     lidar2img = torch.eye(4).repeat(1, 6, 1, 1)  # (1, 6, 4, 4)
     lidar2img[..., 0, 2] = 144.0  # a pinhole-like map: u*d = x + 144 z, v*d = y + 81 z
@@ -182,20 +196,20 @@ def tiny_batch(num_gt: int = 40):
         "gt_boxes": [boxes],
         "gt_labels": [torch.randint(0, 10, (num_gt,), generator=g)],
     }
-    return batch
+    return batch, f"random tensors ({num_gt} GT; data_samples/ missing)"
 
 
-def bench_train_step(repeat: int):
+def bench_train_step(repeat: int, warmup: bool):
     model, what = build_tiny_model()
     model.train()
     crit = SetCriterion.from_config(model.cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=2e-4)
-    batch = tiny_batch()
+    batch, data = tiny_batch()
     match_ms = []
 
     timed_match = crit.match
 
-    def match_and_time(*args):
+    def match_and_time(*args):  # wraps SetCriterion.match to time it inside the step
         t0 = time.perf_counter()
         out = timed_match(*args)
         match_ms.append((time.perf_counter() - t0) * 1e3)
@@ -210,14 +224,16 @@ def bench_train_step(repeat: int):
         loss.backward()
         opt.step()
 
-    step_ms = timeit(step, repeat)
+    step_ms = timeit(step, repeat, warmup)
     match = sorted(match_ms)[len(match_ms) // 2]
-    return what, step_ms, match
+    return what, data, step_ms, match
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="few repeats (CI smoke run)")
+    parser.add_argument(
+        "--quick", action="store_true", help="few repeats, one cold training step (CI smoke run)"
+    )
     args = parser.parse_args()
     seed_everything(0)
     torch.set_num_threads(2)
@@ -232,11 +248,11 @@ def main():
     for name, ms in rows:
         print(f"| {name} | {ms:.2f} | {ms / ref:.2f} |")
 
-    what, step_ms, match_ms = bench_train_step(2 if args.quick else 7)
+    what, data, step_ms, match_ms = bench_train_step(1 if args.quick else 5, warmup=not args.quick)
     print()
-    print("## Share of matching in one tiny training step (batch 1, 300 queries, 40 GT)")
+    print("## Share of matching in one tiny training step (batch 1, 300 queries)")
     print()
-    print(f"model: {what}")
+    print(f"model: {what}; batch: {data}")
     print()
     print("| part | ms | share of step |")
     print("|---|---:|---:|")
