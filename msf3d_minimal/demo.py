@@ -19,7 +19,6 @@ On the committed ``data_samples`` (a tiny nuScenes-format dataset):
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -83,6 +82,7 @@ def run_demo(
 ) -> dict:
     """Run the demo; returns ``summary`` (also written to ``out_dir/summary.json``)."""
     from msf3d_minimal.data import NuScenesDataset
+    from msf3d_minimal.eval.export import write_submission
     from msf3d_minimal.eval.gt import gt_from_tables
     from msf3d_minimal.eval.io import dumps
     from msf3d_minimal.eval.metric import evaluate_with_details
@@ -100,7 +100,7 @@ def run_demo(
     dets = predict_dataset(model, dataset, layers, log=log)
     subs = {layer: to_submission(d, cfg) for layer, d in dets.items()}
     last = cfg.head.num_layers - 1
-    atomic_write_text(out_dir / "results.json", json.dumps(subs[last]))
+    write_submission(out_dir / "results.json", subs[last])
 
     # 3. metrics and breakdowns
     gt = gt_from_tables(dataroot, version, split)

@@ -16,7 +16,6 @@ so no model options are needed. Steps:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from msf3d_minimal.utils import atomic_write_text
+from msf3d_minimal.eval.export import write_submission
 
 
 def decode_layers(model, outputs: dict, batch: dict, layers, topk: int | None = None) -> dict:
@@ -86,12 +85,11 @@ def predict_dataset(model, dataset, layers=(-1,), batch_size: int = 1, log=print
 
 
 def to_submission(detections: dict, cfg) -> dict:
-    """{sample_token: detection dict} (LIDAR_TOP) -> nuScenes submission dict (global frame)."""
-    from msf3d_minimal.eval import export
+    """{sample_token: detection dict} (LIDAR_TOP boxes + lidar2ego, ego2global) -> nuScenes
+    submission dict (global frame), by `msf3d_minimal.eval.export.build_submission`."""
+    from msf3d_minimal.eval.export import build_submission
 
-    return export.to_submission(
-        detections, use_camera=cfg.modality != "lidar", use_lidar=cfg.modality != "camera"
-    )
+    return build_submission(list(detections.values()), cfg.modality)
 
 
 def predict_split(
@@ -118,7 +116,7 @@ def evaluate_model(
     subs = predict_split(model, cfg, dataroot, version, split, layers, log)
     gt = gt_from_tables(dataroot, version, split)
     last = max(subs)
-    atomic_write_text(out_dir / "results.json", json.dumps(subs[last]))
+    write_submission(out_dir / "results.json", subs[last])
     summary = evaluate(gt, subs[last])
     if len(subs) > 1:
         summary = dict(summary, per_layer={layer: evaluate(gt, s) for layer, s in subs.items()})
@@ -156,14 +154,14 @@ def main(argv=None) -> int:
     subs = predict_split(model, cfg, args.dataroot, args.version, args.split, layers)
     out = Path(args.out)
     last = max(subs)
-    atomic_write_text(out, json.dumps(subs[last]))
+    write_submission(out, subs[last])
     n = len(subs[last]["results"])
     boxes = sum(len(v) for v in subs[last]["results"].values())
     print(f"wrote {out}: {n} samples, {boxes} boxes ({cfg.name}/{cfg.modality}, layer {last})")
     if args.all_layers:
         for layer, sub in subs.items():
             path = out.with_name(f"{out.stem}_layer{layer}{out.suffix}")
-            atomic_write_text(path, json.dumps(sub))
+            write_submission(path, sub)
         print(f"wrote {len(subs)} per-layer files {out.stem}_layer*.json beside it")
     return 0
 

@@ -489,12 +489,15 @@ def train(
     if max_samples is not None:  # the first N samples of the split (quick runs, tests)
         dataset = torch.utils.data.Subset(dataset, range(min(max_samples, len(dataset))))
     sampler = ResumableSampler(dataset, ctx.world_size, ctx.rank, seed=cfg.train.seed)
+    # Own generator: starting a DataLoader iterator draws a seed, and from the global RNG that
+    # draw would shift dropout's random numbers after a resume.
     loader = DataLoader(
         dataset,
         batch_size=cfg.train.batch_size,
         sampler=sampler,
         collate_fn=collate,
         num_workers=cfg.train.num_workers,
+        generator=torch.Generator().manual_seed(cfg.train.seed + ctx.rank),
     )
     iters_per_epoch = len(loader)
     total_iters = iters_per_epoch * cfg.train.epochs
@@ -598,8 +601,10 @@ def train(
                 f"mAP {metrics['mean_ap']:.4f}"
             )
         checkpoint()
-    if ctx.world_size > 1:  # DDP keeps the replicas equal; check it, it is cheap
-        checksum = float(sum(p.double().sum() for p in unwrap(model).state_dict().values()))
+    if ctx.world_size > 1:  # DDP keeps the replicas' parameters equal; check it, it is cheap
+        # (BatchNorm running stats are not compared: DDP broadcasts rank 0's buffers at each
+        # forward, so after the last step each process holds its own; rank 0's are saved.)
+        checksum = float(sum(p.detach().double().sum() for p in unwrap(model).parameters()))
         history["replica_checksums"] = _gather(checksum, ctx)
     if ctx.main:
         save_checkpoint(out_dir / "final.pt", model, cfg)  # slim: config + weights
@@ -665,6 +670,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-samples", type=int, default=None, help="use the first N samples only")
     p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument("--log-every", type=int, default=10, help="print every N steps")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads per process")
     return p
 
 
@@ -675,6 +681,8 @@ def main(argv=None) -> int:
             "--resume takes the config from the checkpoint: drop --preset/--set/--init-from"
         )
     cfg = apply_overrides(preset(args.preset), args.overrides)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     try:
         train(
             cfg,

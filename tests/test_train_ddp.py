@@ -1,0 +1,101 @@
+"""Training with torchrun: 2 gloo processes for 2 steps (DDP, sampler split, checkpoint)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import DATA_SAMPLES, ROOT
+
+from msf3d_minimal.config import preset
+from msf3d_minimal.train import (
+    load_checkpoint,
+)
+
+DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
+
+
+def _version(root=DATAROOT) -> str:
+    names = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
+    assert names, f"no v1.0-* table folder in {root}"
+    return names[0]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a loaded 2-core machine two OpenMP threads make the many small
+    ops of the tiny model ~5x slower (measured), and results do not depend on it."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _small(**kw):
+    """Tiny preset cut down further so that a step takes well under a second on 2 cores."""
+    cfg = preset(
+        "tiny",
+        head__num_queries=30,
+        head__num_layers=2,
+        data__image_scale=0.18,
+        train__warmup_iters=2,
+        train__epochs=2,
+        train__batch_size=1,
+    )
+    for k, v in kw.items():
+        cfg.set(k.replace("__", "."), v)
+    return cfg
+
+
+def _weights_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_ddp_two_gloo_processes(tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        "29531",
+        "-m",
+        "msf3d_minimal",
+        "train",
+        "--dataroot",
+        DATAROOT,
+        "--version",
+        _version(),
+        "--out",
+        str(out),
+        "--device",
+        "cpu",
+        "--max-samples",
+        "4",
+        "--log-every",
+        "1",
+        "--set",
+        "head.num_queries=30",
+        "--set",
+        "head.num_layers=2",
+        "--set",
+        "data.image_scale=0.18",
+        "--set",
+        "train.epochs=1",
+    ]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "2 process(es)" in r.stdout
+    ckpt = load_checkpoint(out / "latest.pt")
+    assert ckpt["progress"]["world_size"] == 2 and ckpt["progress"]["global_step"] == 2
+    assert len(ckpt["rng"]) == 2  # one RNG state per process, for --resume
+    sums = json.loads((out / "history.json").read_text())["replica_checksums"]
+    assert len(sums) == 2 and sums[0] == sums[1]
