@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -27,8 +28,6 @@ def _rss_bytes() -> int:
     """Current resident set size (Linux /proc; elsewhere the max RSS so far)."""
     try:
         with open("/proc/self/statm") as f:
-            import os
-
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except OSError:
         return _max_rss_bytes()
@@ -78,7 +77,10 @@ def run_variant(args, dcn: bool) -> dict:
     cmd += ["--device", args.device, "--views", str(args.views), "--repeats", str(args.repeats)]
     cmd += ["--height", str(args.height), "--width", str(args.width)]
     cmd += ["--dcn"] if dcn else []
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # large blocks straight from mmap, so that freed tensors leave the RSS and the max RSS
+    # tracks the live tensors (glibc would otherwise keep and reuse freed heap memory)
+    env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="65536")
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         raise SystemExit(f"benchmark child failed:\n{proc.stdout}\n{proc.stderr}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
