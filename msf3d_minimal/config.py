@@ -223,7 +223,22 @@ def _tuplify(v):
 
 
 def _tiny() -> Config:
-    return Config(name="tiny")
+    cfg = Config(name="tiny")
+    # Tuned by measurement (tests/benchmarks/bench_detector.py): the stride-4 image level cost
+    # 3 G multiply-adds in its 3x3 FPN output conv alone (as much as the whole half-width
+    # ResNet-18) and made the head's sampling backward the slowest part; so the image FPN
+    # starts at stride 8 with an extra stride-2 conv, as the paper's voxel configs do
+    # (strides 8, 16, 32, 64): fwd + bwd 67 -> 48 GFLOP per sample.
+    cfg.camera.neck = FPNConfig(
+        in_channels=(32, 64, 128, 256),
+        out_channels=128,
+        num_outs=4,
+        start_level=1,
+        extra="conv",
+        relu_before_extra=True,
+        norm=False,
+    )
+    return cfg
 
 
 def _paper_common(cfg: Config, depth: int) -> Config:
