@@ -142,8 +142,7 @@ def build_rulebook(x: SparseTensor, kernel_size, stride, padding, subm: bool) ->
         return _subm_rulebook(x, ks)
     coords = x.coords.long()  # (V, 4) b, z, y, x
     dev, V = coords.device, coords.shape[0]
-    offs = _offsets(ks, dev)  # (K, 3)
-    K = offs.shape[0]
+    K = ks[0] * ks[1] * ks[2]
     # regular conv: o = (i + padding - k) / stride must be an integer inside the output grid
     out_shape = tuple((n + 2 * p - k) // s + 1 for n, k, s, p in zip(x.spatial_shape, ks, st, pd))
     if min(out_shape) < 1:
@@ -151,12 +150,18 @@ def build_rulebook(x: SparseTensor, kernel_size, stride, padding, subm: bool) ->
             f"SparseConv3d: output shape {out_shape} is empty for input {x.spatial_shape}, "
             f"kernel {ks}, stride {st}, padding {pd}"
         )
-    num = coords[None, :, 1:] + torch.tensor(pd, device=dev) - offs[:, None, :]  # (K, V, 3)
-    s = torch.tensor(st, device=dev)
-    o = torch.div(num, s, rounding_mode="floor")
-    ok = ((num % s) == 0).all(-1) & ((o >= 0) & (o < torch.tensor(out_shape, device=dev))).all(-1)
-    k_idx, in_rows = ok.nonzero(as_tuple=True)  # (N_pairs,) sorted by k
-    cand = torch.cat([coords[in_rows, :1], o[k_idx, in_rows]], 1)  # (N_pairs, 4) b, z, y, x
+    # per axis first ((k_a, V) arrays, 3 + 3 + 3 rows instead of 27 x 3), then combined
+    axis_o, axis_ok = [], []
+    for a in range(3):
+        num = coords[None, :, 1 + a] + pd[a] - torch.arange(ks[a], device=dev)[:, None]  # (k_a, V)
+        o_a = torch.div(num, st[a], rounding_mode="floor")
+        axis_o.append(o_a)
+        axis_ok.append((num % st[a] == 0) & (o_a >= 0) & (o_a < out_shape[a]))
+    ok = axis_ok[0][:, None, None] & axis_ok[1][None, :, None] & axis_ok[2][None, None]
+    kd, kh, kw, in_rows = ok.nonzero(as_tuple=True)  # (N_pairs,) sorted by offset
+    k_idx = (kd * ks[1] + kh) * ks[2] + kw  # row-major offset index, like the weight
+    o = torch.stack([axis_o[0][kd, in_rows], axis_o[1][kh, in_rows], axis_o[2][kw, in_rows]], 1)
+    cand = torch.cat([coords[in_rows, :1], o], 1)  # (N_pairs, 4) b, z, y, x
     out_keys, out_rows = torch.unique(_keys(cand, out_shape), return_inverse=True)
     first = torch.full((out_keys.numel(),), cand.shape[0], dtype=torch.long, device=dev)
     first.scatter_reduce_(0, out_rows, torch.arange(cand.shape[0], device=dev), "amin")
@@ -288,7 +293,7 @@ class _SparseConvBase(nn.Module):
                 f"{self.weight.dtype}"
             )
         rb = self._rulebook(x)
-        w = self.weight.flatten(2).permute(2, 1, 0)  # (K, cin, cout)
+        w = self.weight.flatten(2).permute(2, 1, 0).contiguous()  # (K, cin, cout)
         out = _RulebookConv.apply(x.features, w, rb.pairs, rb.out_coords.shape[0])  # (V', cout)
         if self.bias is not None:
             out = out + self.bias
