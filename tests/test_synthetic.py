@@ -315,3 +315,47 @@ def test_official_devkit_loads_the_dataset(dataset):
         quat_to_yaw(np.array(out["yaw"])),
         quat_to_yaw(np.array(T["sample_annotation"][0]["rotation"])),
     )
+
+
+def test_lidar_returns_land_on_the_same_objects_in_the_cameras():
+    """Cross-sensor consistency: returns on static objects, projected into each camera at its
+    own time and pose, hit that object's instance pixels (up to LiDAR-camera parallax)."""
+    same = total = 0
+    for si in range(2):
+        gen = S.SceneGenerator(SEED, si, 1)
+        sweep = gen.lidar(gen.key_sweep(0))
+        o = gen.scene.objects
+        static = (o.vs == 0) & (o.vl == 0)
+        for cam in CAMERAS:
+            r = gen.camera(0, cam, 800, 450, shade=False)
+            g2c = np.linalg.inv(r["ego2global"] @ gen.cam2ego[cam])
+            keep = sweep["hit"] >= 0
+            p = sweep["points_global"][keep] @ g2c[:3, :3].T + g2c[:3, 3]
+            hit = sweep["hit"][keep]
+            front = p[:, 2] > 0.5
+            uvw = p[front] @ r["K"].T
+            uv = np.floor(uvw[:, :2] / uvw[:, 2:]).astype(int)
+            hit = hit[front]
+            ok = (uv[:, 0] >= 0) & (uv[:, 0] < 800) & (uv[:, 1] >= 0) & (uv[:, 1] < 450)
+            ok &= static[hit]
+            same += int((r["ids"][uv[ok, 1], uv[ok, 0]] == hit[ok] + 1).sum())
+            total += int(ok.sum())
+    assert total > 1000 and same / total >= 0.85, (same, total)
+
+
+def test_fast_turning_ego_option(tmp_path):
+    """--ego-speed / --curvature fix the drive: ego poses move at that speed and turn."""
+    S.main(["--out", str(tmp_path), "--scenes", "1", "--samples-per-scene", "2", "--tables-only",
+            "--ego-speed", "20", "--curvature", "0.015", "--seed", "1", "--sweeps", "0"])  # fmt: skip
+    T = load(tmp_path)
+    poses = {p["token"]: p for p in T["ego_pose"]}
+    lidar = sorted(
+        (sd for sd in T["sample_data"] if sd["fileformat"] == "pcd"), key=lambda r: r["timestamp"]
+    )
+    a, b = poses[lidar[0]["ego_pose_token"]], poses[lidar[1]["ego_pose_token"]]
+    dt = (b["timestamp"] - a["timestamp"]) * 1e-6
+    speed = np.hypot(*(np.subtract(b["translation"], a["translation"])[:2])) / dt
+    turn = quat_to_yaw(np.array(b["rotation"])) - quat_to_yaw(np.array(a["rotation"]))
+    assert abs(speed - 20) < 0.1 and abs(turn / dt - 20 * 0.015) < 0.01
+    with pytest.raises(SystemExit):
+        S.main(["--out", str(tmp_path / "x"), "--tables-only", "--curvature", "0.5"])

@@ -2,7 +2,7 @@
 
     python -m msf3d_minimal.data.synthetic --out DIR --scenes N --samples-per-scene K --seed S
         [--image-size W H] [--sweeps N] [--version NAME] [--val-scenes N] [--tables-only]
-        [--low-res] [--jpeg-quality Q]
+        [--low-res] [--jpeg-quality Q] [--ego-speed V] [--curvature K]
 
 writes ``DIR/{version}/`` (the 13 tables + splits.json), ``DIR/splits.json``, ``DIR/maps/``,
 ``DIR/samples/{CHANNEL}/`` (key frames: 6 JPEGs and one ``.pcd.bin`` per sample) and
@@ -84,11 +84,12 @@ class SceneGenerator:
     runs.
     """
 
-    def __init__(self, seed: int, scene_index: int, samples_per_scene: int):
+    def __init__(self, seed: int, scene_index: int, samples_per_scene: int,
+                 ego_speed: float | None = None, curvature: float | None = None):  # fmt: skip
         self.seed, self.index, self.num_samples = seed, scene_index, samples_per_scene
         rng = np.random.default_rng([seed, scene_index, 0])
         duration = KEYFRAME_DT * (samples_per_scene + 1)
-        self.scene: Scene = sample_scene(rng, duration)
+        self.scene: Scene = sample_scene(rng, duration, ego_speed=ego_speed, curvature=curvature)
         self._place_in_map()
         self.lidar2ego = lidar2ego_matrix(NUSCENES_CALIBRATION[LIDAR])
         self.cam2ego = {c: lidar2ego_matrix(NUSCENES_CALIBRATION[c]) for c in CAMERAS}
@@ -231,8 +232,13 @@ def _fill_instance_gaps(samples: list[dict]) -> None:
 def generate(out, scenes: int = 2, samples_per_scene: int = 4, seed: int = 0,
              image_size=None, sweeps: int = 9, version: str = "v1.0-synthetic",
              val_scenes: int | None = None, tables_only: bool = False, low_res: bool = False,
-             jpeg_quality: int = 90, progress: bool = False) -> dict:  # fmt: skip
-    """Write a synthetic nuScenes-format dataset to ``out``; returns the tables (dict)."""
+             jpeg_quality: int = 90, progress: bool = False, ego_speed: float | None = None,
+             curvature: float | None = None) -> dict:  # fmt: skip
+    """Write a synthetic nuScenes-format dataset to ``out``; returns the tables (dict).
+
+    ``ego_speed`` / ``curvature`` fix the ego speed (m/s) and road curvature (1/m) of every
+    scene instead of drawing them (e.g. a fast, turning ego to test per-camera ego poses).
+    """
     if scenes < 1 or samples_per_scene < 1:
         raise ValueError(f"need at least 1 scene and 1 sample, got {scenes=}, {samples_per_scene=}")
     if not 0 <= sweeps < SWEEPS_PER_KEYFRAME:
@@ -250,7 +256,7 @@ def generate(out, scenes: int = 2, samples_per_scene: int = 4, seed: int = 0,
     records = []
     for i in range(scenes):
         t0 = time.time()
-        gen = SceneGenerator(seed, i, samples_per_scene)
+        gen = SceneGenerator(seed, i, samples_per_scene, ego_speed, curvature)
         name = f"synthetic-{seed:04d}-{i:04d}"
         records.append(generate_scene(gen, out, name, (W, H), sweeps, tables_only, jpeg_quality))
         if progress:
@@ -283,11 +289,13 @@ def main(argv=None) -> int:
     p.add_argument("--tables-only", action="store_true", help="write no sensor files")
     p.add_argument("--low-res", action="store_true", help="400 x 225 images (fast)")
     p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--ego-speed", type=float, default=None, help="fix the ego speed (m/s)")
+    p.add_argument("--curvature", type=float, default=None, help="fix the road curvature (1/m)")
     a = p.parse_args(argv)
     try:
         tables = generate(a.out, a.scenes, a.samples_per_scene, a.seed, a.image_size, a.sweeps,
                           a.version, a.val_scenes, a.tables_only, a.low_res, a.jpeg_quality,
-                          progress=True)  # fmt: skip
+                          progress=True, ego_speed=a.ego_speed, curvature=a.curvature)  # fmt: skip
     except ValueError as err:
         p.error(str(err))
     print(f"wrote {len(tables['scene'])} scenes, {len(tables['sample'])} samples, "

@@ -120,7 +120,7 @@ class Scene:
     road: Road
     ego_s0: float  # ego s at t = 0
     ego_l: float  # ego lane l
-    ego_v: float  # ego speed along s (m/s)
+    ego_v: float  # ego speed (m/s) along its lane
     objects: Objects
     buildings: np.ndarray  # (B, 7) s, l, z, w, l, h (box in road coords; yaw = heading(s))
     building_color: np.ndarray  # (B, 3)
@@ -128,8 +128,14 @@ class Scene:
 
     def ego_pose(self, t):
         """Ego xy and yaw at time(s) t (ego z = 0, roll = pitch = 0)."""
-        x, y, h = self.road.to_global(self.ego_s0 + self.ego_v * np.asarray(t, float), self.ego_l)
+        x, y, h = self.road.to_global(self.ego_s0 + self.ego_vs * np.asarray(t, float), self.ego_l)
         return x, y, h
+
+    @property
+    def ego_vs(self) -> float:
+        """ds/dt of the ego: its lane is offset from the centerline, so on a curve the
+        centerline rate differs from the ego's speed by the factor 1 / (1 - k l)."""
+        return self.ego_v / (1.0 - self.road.k * self.ego_l)
 
     def object_boxes(self, t: float) -> np.ndarray:
         """Object boxes at time t: (N, 7) global x, y, z, w, l, h, yaw (z = geometric center)."""
@@ -201,20 +207,37 @@ def _size(rng, cls: int, scale=1.0) -> np.ndarray:
     return CLASS_SIZE_MEAN[cls] * scale * (1 + CLASS_SIZE_REL_STD[cls] * z)
 
 
-def sample_scene(rng: np.random.Generator, duration: float, origin=(0.0, 0.0)) -> Scene:
-    """Draw one street scene lasting ``duration`` seconds (ego drive from t = 0)."""
+def sample_scene(rng: np.random.Generator, duration: float, origin=(0.0, 0.0),
+                 ego_speed: float | None = None, curvature: float | None = None) -> Scene:  # fmt: skip
+    """Draw one street scene lasting ``duration`` seconds (ego drive from t = 0).
+
+    ``ego_speed`` (m/s) and ``curvature`` (1/m, left positive; |k| <= 1/60) override the drawn
+    values, e.g. for a fast, turning ego.
+    """
     n_lanes = int(rng.integers(1, 3))
     k = float(rng.choice([0.0, 1.0, -1.0]) * rng.uniform(1 / 400, 1 / 220))
     ego_v = float(rng.uniform(3.0, 11.0))
+    if curvature is not None:
+        if abs(curvature) > 1 / 60:
+            raise ValueError(f"curvature must be within +-1/60 1/m, got {curvature}")
+        k = float(curvature)
+    if ego_speed is not None:
+        if not 0 <= ego_speed <= 40:
+            raise ValueError(f"ego_speed must be within 0..40 m/s, got {ego_speed}")
+        ego_v = float(ego_speed)
     crossing = float(rng.uniform(15, 45) * rng.choice([-1, 1]))
     road = Road(np.asarray(origin, float), float(rng.uniform(-np.pi, np.pi)), k, n_lanes,
                 float(rng.uniform(3.0, 4.5)), crossing)  # fmt: skip
-    ego_l = -LANE_W * (n_lanes - 0.5)  # outer lane in our direction (right-hand traffic)
-    s_lo, s_hi = -95.0, ego_v * duration + 95.0  # objects out to ~90 m ahead/behind of the drive
+    ego_l = -LANE_W * 0.5  # inner lane in our direction (right-hand traffic)
+    s_lo, s_hi = (
+        -95.0,
+        ego_v * 1.1 * duration + 95.0,
+    )  # objects out to ~90 m ahead/behind of the drive
     t = np.linspace(0.0, duration, max(2, int(duration / 0.1) + 1))
     placer = _Placer(t, road)
-    placer.add(-1, "ego", (2.0, 18.0, 1.6), 0.0, ego_l, ego_v, 0.0)  # the ego + headway
-    _place_traffic(rng, placer, road, ego_l, ego_v, s_lo, s_hi)
+    ego_vs = ego_v / (1.0 - k * ego_l)  # centerline rate of the ego (see Scene.ego_vs)
+    placer.add(-1, "ego", (2.0, 18.0, 1.6), 0.0, ego_l, ego_vs, 0.0)  # the ego + headway
+    _place_traffic(rng, placer, road, ego_l, ego_vs, s_lo, s_hi)
     _place_kerb(rng, placer, road, s_lo, s_hi)
     _place_pedestrians(rng, placer, road, s_lo, s_hi)
     _place_roadworks(rng, placer, road, ego_v * duration)
@@ -275,7 +298,7 @@ def _place_kerb(rng, placer, road, s_lo, s_hi):
         l_park = side * (road.lanes_half + PARK_W / 2)
         s = s_lo + rng.uniform(0, 8)
         while s < s_hi:
-            if rng.random() < 0.3:  # an empty bay
+            if rng.random() < 0.45:  # an empty bay
                 s += rng.uniform(4, 12)
                 continue
             cls = int(rng.choice([0, 0, 0, 0, 0, 1, 3]))
@@ -298,7 +321,7 @@ def _place_kerb(rng, placer, road, s_lo, s_hi):
 def _place_pedestrians(rng, placer, road, s_lo, s_hi):
     """Pedestrians walking or standing on both sidewalks, and a group on the zebra crossing."""
     for side in (-1, 1):
-        for _ in range(int(rng.integers(8, 16))):
+        for _ in range(int(rng.integers(10, 20))):
             l = side * (road.half + rng.uniform(0.8, road.sidewalk - 0.4))
             moving = rng.random() < 0.65
             v = float(rng.uniform(0.8, 1.7) * rng.choice([-1, 1])) if moving else 0.0
@@ -341,7 +364,7 @@ def _place_roadworks(rng, placer, road, drive_len):
         keep.append(not inside)
     _rebuild(placer, keep)
     placer.add(CLS["construction_vehicle"], "vehicle.construction",
-               _size(rng, CLS["construction_vehicle"]) * np.array([0.85, 0.8, 1.0]),
+               _size(rng, CLS["construction_vehicle"]),
                s0 + length / 2, side * (road.lanes_half + PARK_W / 2 + 0.4), 0.0, 0.0,
                rng.choice([0.0, np.pi]), "vehicle.parked", (0.95, 0.7, 0.05),
                (0.15, 0.15, 0.15))  # fmt: skip
@@ -407,23 +430,25 @@ def _category(rng, cls: int) -> str:
 
 
 def _buildings(rng, road: Road, s_lo: float, s_hi: float):
-    """A row of buildings (and some low walls) behind each sidewalk, with alleys between."""
+    """A row of buildings (and some low walls) behind each sidewalk, with alleys between, and
+    a second row of taller buildings behind it that closes the view through the gaps."""
     rows, colors = [], []
     for side in (-1, 1):
-        s = s_lo
-        edge = road.half + road.sidewalk
-        while s < s_hi:
-            if rng.random() < 0.2:
-                s += rng.uniform(3, 9)  # an alley
-                continue
-            wall = rng.random() < 0.15
-            length = rng.uniform(6, 20) if wall else rng.uniform(8, 28)
-            depth = 0.3 if wall else rng.uniform(8, 15)
-            height = rng.uniform(1.5, 2.8) if wall else rng.uniform(5, 24)
-            setback = rng.uniform(0.0, 0.5) if wall else rng.uniform(0.0, 2.5)
-            rows.append([s + length / 2, side * (edge + setback + depth / 2), height / 2, depth,
-                         length, height])  # fmt: skip
-            base = np.array([0.75, 0.7, 0.62]) if wall else rng.uniform(0.35, 0.85, 3)
-            colors.append(base * rng.uniform(0.85, 1.0, 3))
-            s += length + rng.uniform(0.0, 1.0)
+        for back in (False, True):
+            s = s_lo
+            edge = road.half + road.sidewalk + (rng.uniform(18, 26) if back else 0.0)
+            while s < s_hi:
+                if not back and rng.random() < 0.2:
+                    s += rng.uniform(3, 9)  # an alley
+                    continue
+                wall = not back and rng.random() < 0.15
+                length = rng.uniform(6, 20) if wall else rng.uniform(8, 28)
+                depth = 0.3 if wall else rng.uniform(8, 15)
+                height = rng.uniform(1.5, 2.8) if wall else rng.uniform(5, 24) + 8 * back
+                setback = rng.uniform(0.0, 0.5) if wall else rng.uniform(0.0, 2.5)
+                rows.append([s + length / 2, side * (edge + setback + depth / 2), height / 2,
+                             depth, length, height])  # fmt: skip
+                base = np.array([0.75, 0.7, 0.62]) if wall else rng.uniform(0.35, 0.85, 3)
+                colors.append(base * rng.uniform(0.85, 1.0, 3))
+                s += length + rng.uniform(0.0, 1.0)
     return np.array(rows), np.array(colors)

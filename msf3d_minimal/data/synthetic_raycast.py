@@ -170,6 +170,11 @@ def surface(cls, local, size, axis, sign, color, color2):
         elif cls == 3:
             paint(np.abs(u - 0.35) < 0.05, color2)
             win = np.zeros(n, bool)
+        if cls in (1, 3):  # cargo box / trailer: panel seams and a livery stripe
+            cargo = (a < 0.75) if cls == 1 else np.ones(n, bool)
+            seam = cargo & ~top & (((a * size[:, 1]) % 1.2) < 0.06) & side
+            rgb[seam] *= 0.7
+            paint(cargo & ~top & (np.abs(u - 0.62) < 0.07), color * 0.8 + 0.1)
         elif cls == 4:
             win = ~top & (u > 0.65) & (u < 0.92) & (a > 0.55) & (a < 0.9)
         else:
