@@ -101,3 +101,16 @@ def test_bad_points_raise_naming_the_sample():
         branch([])
     with pytest.raises(ValueError, match="encoder must be one of"):
         LidarBranch(preset("tiny", lidar__encoder="pointnet"))
+
+
+def test_empty_cloud_in_a_batch():
+    seed_everything(0)
+    branch = LidarBranch(preset("tiny"))
+    outs = branch([torch.zeros(0, 5), cloud(500, 0)])  # training mode
+    assert all(o.shape[0] == 2 and torch.isfinite(o).all() for o in outs)
+    branch.eval()
+    with torch.no_grad():
+        alone = branch([cloud(500, 0)])
+        both = branch([torch.zeros(0, 5), cloud(500, 0)])
+    for a, b in zip(alone, both):  # samples do not leak into each other at test time
+        torch.testing.assert_close(b[1:], a, rtol=1e-5, atol=1e-5)
