@@ -24,7 +24,8 @@ directly with `F.conv3d` on `SparseTensor.dense()`. Departures from spconv: no d
 transposed / inverse convolution, SubM kernels must be odd; the output sites of `SparseConv3d`
 are ordered by their key (b, z, y, x) rather than in spconv's order (values are identical).
 The backward pass is a hand-written `torch.autograd.Function` (same loop, transposed), which
-avoids autograd's one zero-filled gradient buffer per kernel offset.
+avoids autograd's one zero-filled gradient buffer per kernel offset. Results are deterministic
+on CPU; on CUDA `index_add_` accumulates with atomics, so sums may differ in the last bits.
 """
 
 from __future__ import annotations
