@@ -95,18 +95,19 @@ def test_sampled_camera_feature_equals_planted_value():
             :, None, None
         ]
         feats.append(f)
-    sampled = sample_camera_features(feats, grid)  # (1, 1, 6, 4, 3)
-    assert sampled.shape == (1, 1, 6, 4, 3)
+    sampled = sample_camera_features(feats, grid)  # (B, N, L, C, Q) = (1, 6, 4, 3, 1)
+    assert sampled.shape == (1, 6, 4, 3, 1)
     for lvl, stride in enumerate((4, 8, 16, 32)):
-        torch.testing.assert_close(sampled[0, 0, 0, lvl], torch.tensor([1.0, 2.0, float(stride)]))
-    assert sampled[0, 0, 1:].abs().sum() == 0  # nothing planted in the other cameras
+        expect = torch.tensor([1.0, 2.0, float(stride)])
+        torch.testing.assert_close(sampled[0, 0, lvl, :, 0], expect)
+    assert sampled[0, 1:].abs().sum() == 0  # nothing planted in the other cameras
 
 
 def test_bev_sampling_row_is_y_column_is_x():
     f = torch.zeros(1, 1, 8, 8)
     f[0, 0, 1, 6] = 5.0  # row 1 (y near y_min), column 6 (x near x_max)
     ref = torch.tensor([[[(6 + 0.5) / 8, (1 + 0.5) / 8, 0.3]]])  # pixel centre
-    s = sample_bev_features([f], ref)
+    s = sample_bev_features([f], ref)  # (B, L, C, Q)
     assert s.shape == (1, 1, 1, 1)
     assert float(s) == pytest.approx(5.0)
 
@@ -153,9 +154,9 @@ def test_output_is_residual_plus_fused_plus_position():
     from msf3d_minimal.models.attention import denormalize_points
 
     grid, mask = project_to_cameras(denormalize_points(ref), feats["lidar2img"], PAD_HW)
-    img = sample_camera_features(feats["img_feats"], grid)  # (1, 3, 6, 4, c)
-    img_sum = (img * 0.5 * mask.permute(0, 2, 1)[..., None, None]).sum((2, 3))
-    bev_sum = (sample_bev_features(feats["bev_feats"], ref) * 0.5).sum(2)
+    img = sample_camera_features(feats["img_feats"], grid)  # (1, 6, 4, c, 3)
+    img_sum = torch.einsum("bnlcq,bnq->bqc", img * 0.5, mask.float())
+    bev_sum = torch.einsum("blcq->bqc", sample_bev_features(feats["bev_feats"], ref) * 0.5)
     fused = block.output_proj(torch.cat([img_sum, bev_sum], -1))
     expect = x + fused + block.position_encoder(inverse_sigmoid(ref))
     torch.testing.assert_close(out, expect)

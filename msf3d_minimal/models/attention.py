@@ -97,7 +97,8 @@ def sample_camera_features(feats: list[torch.Tensor], grid: torch.Tensor) -> tor
         feats: list of L tensors [B, N, C, h_l, w_l].
         grid: [B, N, Q, 2] normalised (x, y) in [-1, 1] (outside gives zeros).
     Returns:
-        [B, Q, N, L, C] sampled features.
+        [B, N, L, C, Q] sampled features (queries last: the layout ``grid_sample`` returns, so
+        no large transpose is needed before the weighted sum).
     """
     b, n, q, _ = grid.shape
     flat_grid = grid.reshape(b * n, q, 1, 2)  # (B*N, Q, 1, 2)
@@ -107,7 +108,6 @@ def sample_camera_features(feats: list[torch.Tensor], grid: torch.Tensor) -> tor
             raise ValueError(
                 f"camera features must be [B={b}, N={n}, C, h, w], got {tuple(feat.shape)}"
             )
-        c = feat.shape[2]
         s = F.grid_sample(
             feat.flatten(0, 1),
             flat_grid,
@@ -115,8 +115,8 @@ def sample_camera_features(feats: list[torch.Tensor], grid: torch.Tensor) -> tor
             padding_mode="zeros",
             align_corners=False,
         )  # (B*N, C, Q, 1)
-        out.append(s.view(b, n, c, q).permute(0, 3, 1, 2))  # (B, Q, N, C)
-    return torch.stack(out, dim=3)  # (B, Q, N, L, C)
+        out.append(s.view(b, n, feat.shape[2], q))  # (B, N, C, Q)
+    return torch.stack(out, dim=2)  # (B, N, L, C, Q)
 
 
 def sample_bev_features(feats: list[torch.Tensor], ref: torch.Tensor) -> torch.Tensor:
@@ -126,7 +126,7 @@ def sample_bev_features(feats: list[torch.Tensor], ref: torch.Tensor) -> torch.T
         feats: list of L tensors [B, C, h_l, w_l] (row 0 at y_min, column 0 at x_min).
         ref: [B, Q, 3] normalised reference points.
     Returns:
-        [B, Q, L, C] sampled features.
+        [B, L, C, Q] sampled features (queries last, as for the cameras).
     """
     b, q, _ = ref.shape
     grid = (2 * ref[..., :2] - 1).view(b, q, 1, 2)  # (B, Q, 1, 2): x -> width, y -> height
@@ -135,8 +135,8 @@ def sample_bev_features(feats: list[torch.Tensor], ref: torch.Tensor) -> torch.T
         if feat.dim() != 4 or feat.shape[0] != b:
             raise ValueError(f"BEV features must be [B={b}, C, h, w], got {tuple(feat.shape)}")
         s = F.grid_sample(feat, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        out.append(s.squeeze(-1).transpose(1, 2))  # (B, Q, C)
-    return torch.stack(out, dim=2)  # (B, Q, L, C)
+        out.append(s.squeeze(-1))  # (B, C, Q)
+    return torch.stack(out, dim=1)  # (B, L, C, Q)
 
 
 class MSF3DCrossAttention(nn.Module):
@@ -234,12 +234,13 @@ class MSF3DCrossAttention(nn.Module):
             n = grid.shape[1]
             if n != self.num_cams:
                 raise ValueError(f"expected {self.num_cams} cameras in lidar2img, got {n}")
-            sampled = sample_camera_features(img_feats, grid)  # (B, Q, N, L, C)
+            sampled = sample_camera_features(img_feats, grid)  # (B, N, L, C, Q)
             mask = mask.permute(0, 2, 1)  # (B, Q, N)
             w = self.img_attention_weights(q_attn).view(b, q, n, self.num_points, self.num_levels)
             w = w.sigmoid() * mask[..., None, None]  # (B, Q, N, P, L)
             # sum over cameras, points and levels; points share the sampled feature
-            img_out = torch.einsum("bqnpl,bqnlc->bqc", w, sampled)  # (B, Q, C)
+            w_sum = w.sum(3).permute(0, 2, 3, 1).unsqueeze(3)  # (B, N, L, 1, Q)
+            img_out = (sampled * w_sum).sum((1, 2)).transpose(1, 2)  # (B, Q, C)
             branch_out.append(img_out)
             aux.update(img_weights=w, img_mask=mask, img_grid=grid.permute(0, 2, 1, 3))
 
@@ -248,10 +249,11 @@ class MSF3DCrossAttention(nn.Module):
                 raise ValueError(f"modality {self.modality!r} needs bev_feats")
             if len(bev_feats) != self.num_levels:
                 raise ValueError(f"expected {self.num_levels} BEV levels, got {len(bev_feats)}")
-            sampled = sample_bev_features(bev_feats, reference_points)  # (B, Q, L, C)
+            sampled = sample_bev_features(bev_feats, reference_points)  # (B, L, C, Q)
             w = self.bev_attention_weights(q_attn).view(b, q, self.num_points, self.num_levels)
             w = w.sigmoid()  # (B, Q, P, L)
-            bev_out = torch.einsum("bqpl,bqlc->bqc", w, sampled)  # (B, Q, C)
+            w_sum = w.sum(2).transpose(1, 2).unsqueeze(2)  # (B, L, 1, Q)
+            bev_out = (sampled * w_sum).sum(1).transpose(1, 2)  # (B, Q, C)
             branch_out.append(bev_out)
             aux.update(bev_weights=w)
 

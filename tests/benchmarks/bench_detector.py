@@ -69,9 +69,12 @@ def child(modality: str, preset_name: str, threads: int, reps: int) -> dict:
         out = model(batch)
         (out["cls_logits"].sum() + out["box_code"].sum()).backward()
 
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fwd_bwd()  # warm-up, counting floating-point operations (load-independent)
     times = {}
     for name, fn in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
-        fn()  # warm-up
         ts = []
         for _ in range(reps):
             t = time.perf_counter()
@@ -84,6 +87,7 @@ def child(modality: str, preset_name: str, threads: int, reps: int) -> dict:
         "build_s": build_s,
         "fwd": times["fwd"],
         "fwd_bwd": times["fwd_bwd"],
+        "gflop": counter.get_total_flops() / 1e9,
         "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
         "source": source,
     }
@@ -103,13 +107,15 @@ def matmul_s(threads: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="1 timed repetition instead of 3")
+    ap.add_argument("--quick", action="store_true", help="1 thread, 1 timed repetition")
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--reps", type=int, default=None)
     args = ap.parse_args()
     reps = args.reps or (1 if args.quick else 3)
+    # quick mode runs on 1 thread: on a shared, oversubscribed machine 2 threads are slower
+    args.threads = args.threads or (1 if args.quick else 2)
     if args.child:
         print(json.dumps(child(args.child, args.preset, args.threads, reps)))
         return
@@ -126,13 +132,13 @@ def main() -> None:
           f"({2 * 1024**3 / mm / 1e9:.0f} GFLOP/s) in this run")  # fmt: skip
     print()
     print("| modality | params | forward s | fwd + bwd s | fwd+bwd / 2 s budget "
-          "| fwd+bwd / fusion | peak RSS GB |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+          "| fwd+bwd / fusion | fwd+bwd GFLOP | peak RSS GB |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         f, fb = r["fwd"], r["fwd_bwd"]
         print(f"| {r['modality']} | {r['params'] / 1e6:.2f} M | {f[0]:.3f} ({f[1]:.3f}) "
               f"| {fb[0]:.3f} ({fb[1]:.3f}) | {fb[0] / BUDGET_S:.2f} | {fb[0] / fusion:.2f} "
-              f"| {r['peak_gb']:.2f} |")  # fmt: skip
+              f"| {r['gflop']:.1f} | {r['peak_gb']:.2f} |")  # fmt: skip
 
 
 if __name__ == "__main__":
