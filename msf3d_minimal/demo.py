@@ -65,7 +65,9 @@ def load_model(checkpoint: Path, log=print):
         return model, cfg, True
     banner = UNTRAINED_BANNER.format(ckpt=checkpoint)
     log(banner)
-    print(banner, file=sys.stderr)
+    print(
+        f"WARNING: {checkpoint} is missing: untrained model, meaningless metrics", file=sys.stderr
+    )
     seed_everything(0)
     cfg = preset("tiny")
     return build_detector(cfg).eval(), cfg, False
@@ -82,10 +84,10 @@ def run_demo(
 ) -> dict:
     """Run the demo; returns ``summary`` (also written to ``out_dir/summary.json``)."""
     from msf3d_minimal.data import NuScenesDataset
+    from msf3d_minimal.eval import evaluate_with_details
     from msf3d_minimal.eval.export import write_submission
     from msf3d_minimal.eval.gt import gt_from_tables
     from msf3d_minimal.eval.io import dumps
-    from msf3d_minimal.eval.metric import evaluate_with_details
     from msf3d_minimal.predict import predict_dataset, to_submission
 
     t0 = time.perf_counter()
@@ -111,7 +113,7 @@ def run_demo(
     atomic_write_text(out_dir / "breakdowns.json", dumps(breakdowns))
 
     # 4. figures
-    written = draw_figures(out_dir, dataset, dets[last], details) if figures else []
+    written = draw_figures(out_dir, dataset, dets[last], summary, details) if figures else []
 
     seconds = time.perf_counter() - t0
     result = {
@@ -139,46 +141,52 @@ def run_demo(
 
 
 def compute_breakdowns(gt, subs: dict) -> dict:
-    """The paper's breakdowns: mAP by ego distance and by object size (last layer), and NDS /
-    mAP of every decoder layer (`msf3d_minimal.eval.breakdown`)."""
+    """The paper's breakdowns (`msf3d_minimal.eval.breakdown`): mAP by ego distance and by
+    object size of the last layer, NDS / mAP of every decoder layer."""
     from msf3d_minimal.eval import breakdown
 
     last = max(subs)
+    layers = breakdown.evaluate_layers(gt, [subs[k] for k in sorted(subs)])
     return {
-        "distance": breakdown.by_distance(gt, subs[last]),
-        "size": breakdown.by_size(gt, subs[last]),
-        "layer": breakdown.by_layer(gt, [subs[k] for k in sorted(subs)]),
+        "distance": breakdown.map_by_distance(gt, subs[last]),
+        "size": breakdown.map_by_size(gt, subs[last]),
+        "layer": [{"mean_ap": s["mean_ap"], "nd_score": s["nd_score"]} for s in layers],
     }
 
 
-def draw_figures(out_dir: Path, dataset, dets: dict, details: dict) -> list[Path]:
-    """BEV + camera grid of the first sample, PR curves; returns the PNG paths."""
+def draw_figures(out_dir: Path, dataset, dets: dict, summary: dict, details: dict) -> list:
+    """BEV + 6-camera grid of the first sample (GT solid, predictions above SCORE_THR dashed),
+    and per-class PR / TP-error curves; returns the PNG paths."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from msf3d_minimal import viz
-    from msf3d_minimal.eval import plots
+    from msf3d_minimal.eval.plots import save_all
 
     item = dataset[0]
     det = dets[item["sample_token"]]
-    keep = det["scores"] > SCORE_THR
-    pred_boxes, pred_labels = det["boxes"][keep], det["labels"][keep]
-    paths = []
-    fig = viz.plot_bev(item["points"], item["gt_boxes"], item["gt_labels"], pred_boxes, pred_labels)
-    paths.append(_save(fig, out_dir / "bev.png", plt))
-    fig = viz.plot_camera_grid(
-        item["images"],
-        item["lidar2img"],
+    pred = dict(
+        pred_boxes=det["boxes"],
+        pred_labels=det["labels"],
+        pred_scores=det["scores"],
+        score_thresh=SCORE_THR,
+    )
+    ax = viz.plot_bev(
+        item["points"],
         item["gt_boxes"],
         item["gt_labels"],
-        pred_boxes,
-        pred_labels,
+        **pred,
+        title=f"BEV {item['sample_token'][:8]}",
+    )
+    paths = [_save(ax.figure, out_dir / "bev.png", plt)]
+    fig = viz.plot_cameras(
+        item["images"], item["lidar2img"], item["gt_boxes"], item["gt_labels"], **pred
     )
     paths.append(_save(fig, out_dir / "cameras.png", plt))
-    fig = plots.plot_pr_curves(details)
-    paths.append(_save(fig, out_dir / "pr_curves.png", plt))
+    paths += [Path(p) for p in save_all(details, summary, out_dir / "plots")]
+    plt.close("all")
     return paths
 
 
@@ -190,23 +198,18 @@ def _save(fig, path: Path, plt) -> Path:
 
 
 def metrics_table(summary: dict, breakdowns: dict, trained: bool) -> str:
-    """Markdown table of NDS, mAP, TP errors, the distance / size / layer breakdowns."""
-    rows = [("NDS", summary["nd_score"]), ("mAP", summary["mean_ap"])]
-    names = {
-        "trans_err": "mATE",
-        "scale_err": "mASE",
-        "orient_err": "mAOE",
-        "vel_err": "mAVE",
-        "attr_err": "mAAE",
-    }
-    rows += [(names[k], summary["tp_errors"][k]) for k in names]
+    """The metric's console table (`msf3d_minimal.eval.table`) plus the breakdowns."""
+    from msf3d_minimal.eval.breakdown import layer_table
+    from msf3d_minimal.eval.table import format_table
+
+    lines = [format_table(summary), "", layer_table(breakdowns["layer"])]
     for kind in ("distance", "size"):
-        rows += [(f"mAP {kind} {b}", v) for b, v in breakdowns[kind].items()]
-    rows += [(f"NDS layer {k}", v) for k, v in breakdowns["layer"].items()]
-    head = "| metric | value |\n|---|---|"
-    lines = [f"| {name} | {value:.4f} |" for name, value in rows]
-    warn = "" if trained else "\n(UNTRAINED model: the numbers above are meaningless)"
-    return "\n".join([head, *lines]) + warn
+        lines += ["", f"| {kind} | mAP | GT boxes |", "|---|---|---|"]
+        for bucket, r in breakdowns[kind].items():
+            lines.append(f"| {bucket} | {r['mAP']:.4f} | {sum(r['num_gt'].values())} |")
+    if not trained:
+        lines += ["", "(UNTRAINED model: every number above is meaningless)"]
+    return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,108 @@
+"""predict: a checkpoint (config inside) -> a valid nuScenes submission for every sample."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import DATA_SAMPLES
+
+from msf3d_minimal.__main__ import main
+from msf3d_minimal.config import preset
+from msf3d_minimal.data import NuScenesDataset, collate
+from msf3d_minimal.eval.gt import gt_from_tables
+from msf3d_minimal.eval.io import load_gt, load_submission
+from msf3d_minimal.models import build_detector
+from msf3d_minimal.predict import decode_layers
+from msf3d_minimal.train import save_checkpoint
+
+DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
+
+
+def _version(root=DATAROOT) -> str:
+    names = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
+    assert names, f"no v1.0-* table folder in {root}"
+    return names[0]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: faster for the tiny model's small ops on a loaded 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _cfg():
+    return preset("tiny", head__num_queries=12, head__num_layers=3, data__image_scale=0.18)
+
+
+def test_predict_cli_writes_a_valid_submission(tmp_path, capsys):
+    torch.manual_seed(0)
+    cfg = _cfg()
+    save_checkpoint(tmp_path / "m.pt", build_detector(cfg), cfg)
+    out = tmp_path / "results.json"
+    rc = main(
+        [
+            "predict",
+            "--checkpoint",
+            str(tmp_path / "m.pt"),
+            "--dataroot",
+            DATAROOT,
+            "--version",
+            _version(),
+            "--split",
+            "val",
+            "--out",
+            str(out),
+            "--all-layers",
+        ]
+    )
+    assert rc == 0
+    sub = json.loads(out.read_text())
+    gt = load_gt(gt_from_tables(DATAROOT, _version(), "val"))
+    boxes, meta = load_submission(sub, gt)  # the metric's own validation: same sample set
+    assert meta["use_camera"] and meta["use_lidar"]
+    per_sample = [len(v) for v in sub["results"].values()]
+    assert max(per_sample) <= 12 * 10  # top-K clamped to Q x classes: the checkpoint's config
+    for layer in range(3):
+        assert (tmp_path / f"results_layer{layer}.json").is_file()
+    assert json.loads((tmp_path / "results_layer2.json").read_text()) == sub  # last layer
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_all_layers_from_one_pass_equal_model_predict():
+    torch.manual_seed(0)
+    cfg = _cfg()
+    model = build_detector(cfg).eval()
+    ds = NuScenesDataset.from_config(cfg, DATAROOT, _version(), split="val")
+    batch = collate([ds[0]])
+    with torch.no_grad():
+        per_layer = decode_layers(model, model(batch), batch, range(3))
+    for layer in range(3):
+        ref = model.predict(batch, layer=layer)[0]
+        got = per_layer[layer][0]
+        for key in ("boxes", "scores", "labels"):
+            assert torch.equal(ref[key], got[key]), (layer, key)
+    assert not torch.equal(per_layer[0][0]["boxes"], per_layer[2][0]["boxes"])
+
+
+def test_predict_rejects_a_foreign_checkpoint(tmp_path):
+    bad = tmp_path / "bad.pt"
+    torch.save({"state_dict": {}}, bad)
+    with pytest.raises(ValueError, match="bad.pt"):
+        main(
+            [
+                "predict",
+                "--checkpoint",
+                str(bad),
+                "--dataroot",
+                DATAROOT,
+                "--out",
+                str(tmp_path / "r.json"),
+            ]
+        )
