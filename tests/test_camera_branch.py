@@ -23,11 +23,29 @@ def test_tiny_shapes_and_padding():
     with torch.no_grad():
         feats, pad_hw = branch(_images(b=1))
     assert pad_hw == (192, 288)  # 162 -> 192, 288 stays
+    # the tiny FPN starts at stride 8 and adds a stride-2 conv level: strides 8, 16, 32, 64
+    cfg = preset("tiny")
+    assert cfg.camera.neck.start_level == 1 and cfg.camera.neck.extra == "conv"
     assert [tuple(f.shape) for f in feats] == [
-        (1, 6, 128, 48, 72),
         (1, 6, 128, 24, 36),
         (1, 6, 128, 12, 18),
         (1, 6, 128, 6, 9),
+        (1, 6, 128, 3, 5),
+    ]
+
+
+def test_stride_4_neck_shapes():
+    seed_everything(0)
+    cfg = preset("tiny", camera__neck__start_level=0, camera__neck__extra="none")
+    branch = CameraBranch(cfg).eval()
+    with torch.no_grad():
+        feats, pad_hw = branch(_images(b=2, v=2, h=100, w=150))
+    assert pad_hw == (128, 160)
+    assert [tuple(f.shape) for f in feats] == [
+        (2, 2, 128, 32, 40),
+        (2, 2, 128, 16, 20),
+        (2, 2, 128, 8, 10),
+        (2, 2, 128, 4, 5),
     ]
 
 
