@@ -13,7 +13,7 @@ hard voxelization):
 How it is vectorised: one stable sort of the points by their linear cell key groups the points
 of each voxel together in input order (step 3 is the rank inside a group); the first point of
 each group (its smallest index, thanks to the stable sort) gives the voxel order of step 2 by a
-second, much smaller sort over the voxels. spconv does the same with a hash table and a serial
+prefix sum over the input rows. spconv does the same with a hash table and a serial
 loop in C++; the sort gives the same numbering.
 """
 
@@ -109,12 +109,15 @@ def voxelize(
     group_of = torch.cumsum(new_group, 0) - 1  # (P_in,) group id of each sorted point
     rank_in_group = torch.arange(n_in, device=device) - group_start[group_of]  # (P_in,)
 
-    # 3. voxels numbered by their first point: sort groups by the first point's input index
+    # 3. voxels numbered by their first point: a group's voxel number is the count of groups
+    #    whose first point comes before its own (a prefix sum over input rows, no second sort)
     first_point = order[group_start]  # (G,) smallest input index of each group (stable sort)
-    voxel_order = torch.argsort(first_point)  # (G,) groups in voxel order
-    voxel_of_group = torch.empty_like(voxel_order)
-    voxel_of_group[voxel_order] = torch.arange(len(voxel_order), device=device)
-    num_voxels = min(len(voxel_order), max_voxels)
+    is_first = torch.zeros(len(points), dtype=torch.int32, device=device)
+    is_first[first_point] = 1
+    voxel_of_group = (torch.cumsum(is_first, 0, dtype=torch.int64) - 1)[first_point]  # (G,)
+    voxel_order = torch.empty_like(voxel_of_group)  # (G,) group of each voxel
+    voxel_order[voxel_of_group] = torch.arange(len(first_point), device=device)
+    num_voxels = min(len(first_point), max_voxels)
 
     # 4. apply both caps and copy the kept points into their slots
     voxel_id = voxel_of_group[group_of]  # (P_in,) voxel of each sorted point
