@@ -8,9 +8,10 @@ direction (x, y, 1) equals the camera depth z, so the depth buffer is z-depth.
 
 Appearance: ground with lane markings, zebra crossing and sidewalk joints, a sky gradient,
 facades with windows, objects with per-class patterns (`synthetic_raycast.surface`), Lambert
-shading from a per-scene sun, and distance haze. Departures from a real camera: no lens
-distortion (nuScenes images are undistorted too), no motion blur, no anti-aliasing, no
-shadows.
+shading from a per-scene sun, object shadows on the ground, and distance haze. Departures
+from a real camera: no lens distortion (nuScenes images are undistorted too), no motion blur,
+no anti-aliasing, no sensor noise, and only objects cast shadows (buildings do not; shadows
+fall on the ground only).
 
 The instance buffer holds ``object index + 1`` (0 = ground, sky or building); it is returned,
 never written to the dataset.
@@ -61,6 +62,59 @@ def clipped_projection(corners_cam: np.ndarray, K: np.ndarray):
         pts.append(a[cross] + w[:, None] * (b[cross] - a[cross]))
     p = np.concatenate(pts) @ K.T
     return p[:, :2] / p[:, 2:3]
+
+
+def _cast_shadows(image, ground, gx, gy, scene: Scene, obj, cam2global, K, strength=0.55):
+    """Darken the ground in the sun shadows of the objects (not of buildings; shadows fall on
+    the ground only). A box's shadow on z = 0 is the convex hull of its footprint and the
+    footprint shifted away from the sun by h / tan(sun elevation); each shadow is tested only
+    inside its projected rectangle, like the boxes."""
+    sun = scene.sun
+    shift = -sun[:2] / sun[2]  # ground offset per metre of height
+    H, W = ground.shape
+    gmap_x = np.full((H, W), np.nan, np.float32)
+    gmap_y = np.full((H, W), np.nan, np.float32)
+    gmap_x[ground], gmap_y[ground] = gx, gy
+    shade = np.ones((H, W), np.float32)
+    corners = box_corners_np(obj)  # (N, 8, 3): top face 0-3, bottom 4-7
+    for b in range(len(obj)):
+        foot = corners[b, 4:, :2]
+        moved = foot + shift * obj[b, 5]
+        pts = np.concatenate([moved, foot])  # same corner topology as a box
+        cam = (np.c_[pts, np.zeros(8)] - cam2global[:3, 3]) @ cam2global[:3, :3]
+        uv = clipped_projection(cam, K)
+        if len(uv) == 0:
+            continue
+        u0, v0 = max(0, int(np.floor(uv[:, 0].min()))), max(0, int(np.floor(uv[:, 1].min())))
+        u1, v1 = min(W, int(np.ceil(uv[:, 0].max())) + 1), min(H, int(np.ceil(uv[:, 1].max())) + 1)
+        if u1 <= u0 or v1 <= v0:
+            continue
+        hull = _convex_hull(pts)
+        x, y = gmap_x[v0:v1, u0:u1], gmap_y[v0:v1, u0:u1]
+        inside = np.isfinite(x)
+        for i in range(len(hull)):  # inside a counter-clockwise hull: left of every edge
+            (ax, ay), (bx, by) = hull[i], hull[(i + 1) % len(hull)]
+            with np.errstate(invalid="ignore"):
+                inside &= (bx - ax) * (y - ay) - (by - ay) * (x - ax) >= 0
+        shade[v0:v1, u0:u1][inside] = strength
+    image[ground] *= shade[ground][:, None]
+
+
+def _convex_hull(pts: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull of a few 2-D points (monotone chain)."""
+    p = sorted(map(tuple, pts))
+
+    def half(seq):
+        out = []
+        for q in seq:
+            while len(out) >= 2 and (out[-1][0] - out[-2][0]) * (q[1] - out[-2][1]) - (
+                    out[-1][1] - out[-2][1]) * (q[0] - out[-2][0]) <= 0:  # fmt: skip
+                out.pop()
+            out.append(q)
+        return out
+
+    lower, upper = half(p), half(p[::-1])
+    return np.array(lower[:-1] + upper[:-1])
 
 
 def render(scene: Scene, t: float, cam2ego: np.ndarray, K: np.ndarray, width: int, height: int,
@@ -139,6 +193,7 @@ def render(scene: Scene, t: float, cam2ego: np.ndarray, K: np.ndarray, width: in
         gx = o[0] + dirs[..., 0][ground] * depth[ground]
         gy = o[1] + dirs[..., 1][ground] * depth[ground]
         image[ground] = ground_color(scene.road, gx, gy)
+        _cast_shadows(image, ground, gx, gy, scene, obj, cam2global, K)
         sky = ~painted & ~ground
         elev = dirs[..., 2][sky] / np.linalg.norm(dirs[sky], axis=-1)
         w = np.clip(elev * 3.0, 0, 1)[:, None]
