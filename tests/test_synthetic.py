@@ -13,14 +13,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import devkit_python, need_reference
+from conftest import DATA_SAMPLES, devkit_python, need_reference
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from matplotlib.path import Path as MplPath
 from scipy.spatial import ConvexHull
 
 from msf3d_minimal.constants import CAMERAS, CATEGORY_TO_CLASS, CLASSES, LIDAR
 from msf3d_minimal.data import synthetic as S
 from msf3d_minimal.data.synthetic_camera import clipped_projection
-from msf3d_minimal.data.synthetic_layout import CLASS_SIZE_MEAN
+from msf3d_minimal.data.synthetic_layout import CLASS_SIZE_MEAN, Road
 from msf3d_minimal.data.synthetic_lidar import RANGE_NOISE
 from msf3d_minimal.geometry import quat_to_rotmat, quat_to_yaw, transform_matrix
 
@@ -359,3 +361,31 @@ def test_fast_turning_ego_option(tmp_path):
     assert abs(speed - 20) < 0.1 and abs(turn / dt - 20 * 0.015) < 0.01
     with pytest.raises(SystemExit):
         S.main(["--out", str(tmp_path / "x"), "--tables-only", "--curvature", "0.5"])
+
+
+def test_data_samples_is_what_its_readme_command_writes(tmp_path):
+    """The committed tables are exactly those of the README's command (tables-only rerun)."""
+    readme = (DATA_SAMPLES / "README.md").read_text()
+    args = ["--scenes", "3", "--samples-per-scene", "4", "--seed", "0", "--image-size", "800",
+            "450", "--sweeps", "2", "--val-scenes", "1", "--jpeg-quality", "85"]  # fmt: skip
+    assert "python -m msf3d_minimal.data.synthetic --out data_samples" in readme
+    for a in args[::2]:
+        assert a in readme
+    S.main(["--out", str(tmp_path), "--tables-only", *args])
+    for t in TABLES:
+        f = Path("v1.0-synthetic") / f"{t}.json"
+        assert (tmp_path / f).read_bytes() == (DATA_SAMPLES / f).read_bytes(), t
+    assert (tmp_path / "splits.json").read_bytes() == (DATA_SAMPLES / "splits.json").read_bytes()
+
+
+@settings(max_examples=25, deadline=None)
+@given(k=st.sampled_from([0.0, 1 / 300, -1 / 250, 1 / 60]), s=st.floats(-150, 150),
+       l=st.floats(-30, 30), h0=st.floats(-3.1, 3.1))  # fmt: skip
+def test_road_coordinates_round_trip(k, s, l, h0):
+    road = Road(np.array([200.0, 150.0]), h0, k, 2, 4.0, 20.0)
+    x, y, heading = road.to_global(s, l)
+    s2, l2 = road.to_road(x, y)
+    assert abs(s2 - s) < 1e-6 and abs(l2 - l) < 1e-6
+    x2, y2, _ = road.to_global(s + 1e-4, l)  # heading is the direction of increasing s
+    d = (np.arctan2(y2 - y, x2 - x) - heading + np.pi) % (2 * np.pi) - np.pi
+    assert abs(d) < 1e-3
