@@ -91,7 +91,6 @@ def run_demo(
     from msf3d_minimal.predict import predict_dataset, to_submission
 
     t0 = time.perf_counter()
-    torch.set_num_threads(min(torch.get_num_threads(), 4))
     out_dir, dataroot = Path(out_dir), Path(dataroot)
     version = version or find_version(dataroot)
     model, cfg, trained = load_model(checkpoint, log)
@@ -224,11 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="val", help="split to evaluate (default val)")
     p.add_argument("--checkpoint", default=str(CHECKPOINT), help="model checkpoint")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     run_demo(
         args.out,
         args.dataroot,

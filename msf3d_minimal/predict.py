@@ -140,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write results_layer{l}.json for every decoder layer (one pass)",
     )
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     return p
 
 
@@ -147,6 +148,8 @@ def main(argv=None) -> int:
     from msf3d_minimal.train import model_from_checkpoint
 
     args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda was asked for but torch.cuda.is_available() is False")
     model, cfg = model_from_checkpoint(args.checkpoint, map_location=args.device)
