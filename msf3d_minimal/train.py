@@ -480,6 +480,11 @@ def train(
     out_dir = Path(out_dir)
     ckpt = load_checkpoint(resume) if resume else None
     if ckpt is not None:
+        if "progress" not in ckpt or "optimizer" not in ckpt:
+            raise ValueError(
+                f"{resume} holds weights only (no optimiser state or progress): "
+                "resume from a latest.pt, or start from it with --init-from"
+            )
         cfg = Config.from_dict(ckpt["config"])
     seed_everything(cfg.train.seed + ctx.rank)
 
@@ -530,6 +535,11 @@ def train(
                 f"{resume} was written by {p['world_size']} processes; resume it "
                 f"with as many (now {ctx.world_size}) to keep the data order"
             )
+        if p.get("iters_per_epoch", iters_per_epoch) != iters_per_epoch:
+            raise ValueError(
+                f"{resume} had {p['iters_per_epoch']} iterations per epoch, this "
+                f"dataset gives {iters_per_epoch}: resume on the same data"
+            )
         epoch, step_in_epoch, global_step = p["epoch"], p["step_in_epoch"], p["global_step"]
         history = ckpt.get("history", history)
         set_rng_state(ckpt["rng"][ctx.rank])
@@ -543,6 +553,7 @@ def train(
                 step_in_epoch=step_in_epoch,
                 global_step=global_step,
                 world_size=ctx.world_size,
+                iters_per_epoch=iters_per_epoch,
             )
             save_checkpoint(
                 out_dir / name, model, cfg, optimizer, scheduler, progress, rng, history
@@ -683,6 +694,10 @@ def main(argv=None) -> int:
     cfg = apply_overrides(preset(args.preset), args.overrides)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(
+            "error: --device cuda was asked for but torch.cuda.is_available() is False"
+        )
     try:
         train(
             cfg,

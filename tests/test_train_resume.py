@@ -77,6 +77,8 @@ def test_resume_is_bit_identical(tmp_path):
     ca, cb = load_checkpoint(full / "latest.pt"), load_checkpoint(part / "latest.pt")
     assert ca["scheduler"]["last_epoch"] == cb["scheduler"]["last_epoch"] == 4
     assert ca["progress"] == cb["progress"]
+    with pytest.raises(ValueError, match="weights only"):  # final.pt is slim: not resumable
+        train(cfg, DATAROOT, v, tmp_path / "x", device="cpu", resume=full / "final.pt")
 
 
 def test_init_from_single_sensor_checkpoints(tmp_path):
