@@ -389,3 +389,32 @@ def test_road_coordinates_round_trip(k, s, l, h0):
     x2, y2, _ = road.to_global(s + 1e-4, l)  # heading is the direction of increasing s
     d = (np.arctan2(y2 - y, x2 - x) - heading + np.pi) % (2 * np.pi) - np.pi
     assert abs(d) < 1e-3
+
+
+def test_key_frame_files_agree_with_num_lidar_pts(dataset):
+    """What a user sees: key-frame points (file, LIDAR_TOP frame) taken to the global frame by
+    the tables' calibration and ego pose fall inside each annotation box (grown by the range
+    noise) at least num_lidar_pts times."""
+    T = load(dataset)
+    idx = {t: {r["token"]: r for r in T[t]} for t in TABLES}
+    checked = 0
+    for sd in T["sample_data"]:
+        if sd["fileformat"] != "pcd" or not sd["is_key_frame"]:
+            continue
+        cs, pose = (
+            idx["calibrated_sensor"][sd["calibrated_sensor_token"]],
+            idx["ego_pose"][sd["ego_pose_token"]],
+        )
+        M = transform_matrix(pose["translation"], pose["rotation"]) @ transform_matrix(cs["translation"], cs["rotation"])  # fmt: skip
+        pts = np.fromfile(dataset / sd["filename"], dtype="<f4").reshape(-1, 5)[:, :3].astype(float)
+        glob = pts @ M[:3, :3].T + M[:3, 3]
+        for a in T["sample_annotation"]:
+            if a["sample_token"] != sd["sample_token"] or a["num_lidar_pts"] == 0:
+                continue
+            R = quat_to_rotmat(np.asarray(a["rotation"]))
+            local = (glob - a["translation"]) @ R
+            half = np.array([a["size"][1], a["size"][0], a["size"][2]]) / 2 + 5 * RANGE_NOISE
+            inside = np.all(np.abs(local) <= half, axis=1).sum()
+            assert inside >= a["num_lidar_pts"], (a["token"], inside, a["num_lidar_pts"])
+            checked += 1
+    assert checked >= 20
