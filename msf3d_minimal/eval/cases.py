@@ -67,11 +67,14 @@ def random_case(
     custom_split: bool = False,
     score_decimals: int | None = 1,
     exact_false_positives: bool = False,
+    pred_nan_velocity: float = 0.1,
 ) -> tuple[dict, dict]:
     """A random (GT.json dict, submission dict). ``classes`` limits the GT classes (others then
     have no GT but may have predictions); ``score_decimals`` rounds scores (ties); with
     ``custom_split`` the submission has extra tokens and a shuffled order;
-    ``exact_false_positives``: exactly ``false_positives`` per sample, else 0 to that many."""
+    ``exact_false_positives``: exactly ``false_positives`` per sample, else 0 to that many;
+    ``pred_nan_velocity``: fraction of predictions with a NaN velocity (a real detector has
+    none; the devkit accepts them)."""
     rng = np.random.default_rng(seed)
     gt_classes = (
         list(classes) if classes is not None else list(rng.choice(CLASSES, 7, replace=False))
@@ -107,10 +110,11 @@ def random_case(
                 pyaw = yaw + rng.normal(0, 0.3) + (np.pi if rng.random() < 0.2 else 0.0)
                 pvel = (
                     [np.nan, np.nan]
-                    if rng.random() < 0.1
+                    if rng.random() < pred_nan_velocity
                     else list(np.array(vel) + rng.normal(0, 1, 2))
                 )
-                pvel = [0.0 if np.isnan(v) and rng.random() < 0.5 else v for v in pvel]
+                no_nan = pred_nan_velocity == 0  # NaN from a NaN GT velocity: 0 or kept
+                pvel = [0.0 if np.isnan(v) and (no_nan or rng.random() < 0.5) else v for v in pvel]
                 pname = name if rng.random() > 0.1 else str(rng.choice(CLASSES))
                 pattr = str(rng.choice(ATTRS[pname]))
                 pr.append((pxyz, size * rng.uniform(0.7, 1.3, 3), pyaw, pvel, pname, pattr))
@@ -185,3 +189,66 @@ def predictions_from_gt(gt: dict, seed: int, keep: float = 0.8, false_positives:
     order = list(results)
     rng.shuffle(order)
     return {"meta": dict(META), "results": {t: results[t] for t in order}}
+
+
+def make_box(token, xyz, size=(1.95, 4.62, 1.73), yaw=0.0, vel=(0.0, 0.0), name="car",
+             attr="", score=None, num_pts=None) -> dict:  # fmt: skip
+    """One box in the devkit's serialization (a prediction with ``score``, GT with num_pts)."""
+    extra = {} if score is None else {"detection_score": float(score)}
+    if num_pts is not None:
+        extra.update(num_pts=int(num_pts), detection_score=-1.0)
+    return _box(token, xyz, size, yaw, vel, name, attr, **extra)
+
+
+def make_case(gt_boxes: dict, pred_boxes: dict, ego=(0.0, 0.0, 0.0), racks=None) -> tuple:
+    """(GT.json dict, submission dict) from {token: [GT boxes]} and {token: [predictions]}."""
+    samples = {t: {"ego_translation": [float(v) for v in ego],
+                   "bike_racks": (racks or {}).get(t, [])} for t in gt_boxes}  # fmt: skip
+    gt = {"meta": {"split": "handmade", "custom_split": False}, "results": gt_boxes,
+          "samples": samples}  # fmt: skip
+    return gt, {"meta": dict(META), "results": {t: pred_boxes.get(t, []) for t in gt_boxes}}
+
+
+def perfect_submission(gt: dict, seed: int = 0) -> dict:
+    """Predict exactly the GT boxes the official filter keeps (NaN velocity -> 0), with random
+    scores: every class with GT gets AP 1 and zero TP errors (up to the NaN rules)."""
+    from msf3d_minimal.eval.io import load_gt
+    from msf3d_minimal.eval.metric import keep_mask
+
+    rng = np.random.default_rng(seed)
+    g = load_gt(gt)
+    keep = keep_mask(g.boxes, g)
+    out, i = {}, 0
+    for tok, boxes in gt["results"].items():
+        out[tok] = []
+        for b in boxes:
+            if keep[i]:
+                p = {k: b[k] for k in ("sample_token", "translation", "size", "rotation",
+                                       "detection_name", "attribute_name")}  # fmt: skip
+                p["velocity"] = [0.0 if np.isnan(v) else v for v in b["velocity"]]
+                p["detection_score"] = float(rng.random())
+                out[tok].append(p)
+            i += 1
+    return {"meta": dict(META), "results": out}
+
+
+def perturb_submission(sub: dict, shift: float = 0.0, yaw: float = 0.0, size_scale: float = 1.0,
+                       zero_velocity: bool = False, seed: int = 0) -> dict:  # fmt: skip
+    """A copy of ``sub`` with typical mistakes: centers moved by ``shift`` metres in a random
+    x-y direction, yaw rotated by ``yaw`` radians, sizes scaled, velocities set to 0."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for tok, boxes in sub["results"].items():
+        out[tok] = []
+        for b in boxes:
+            b = dict(b)
+            a = rng.uniform(-np.pi, np.pi)
+            t = b["translation"]
+            b["translation"] = [t[0] + shift * np.cos(a), t[1] + shift * np.sin(a), t[2]]
+            q = b["rotation"]
+            b["rotation"] = yaw_quat(2 * np.arctan2(q[3], q[0]) + yaw)
+            b["size"] = [s * size_scale for s in b["size"]]
+            if zero_velocity:
+                b["velocity"] = [0.0, 0.0]
+            out[tok].append(b)
+    return {"meta": dict(sub["meta"]), "results": out}

@@ -22,9 +22,15 @@ import json
 import math
 import operator
 from dataclasses import dataclass
+from itertools import chain, repeat
 from pathlib import Path
 
 import numpy as np
+
+try:  # optional: a faster parser for big submissions
+    import orjson
+except ImportError:  # pragma: no cover
+    orjson = None
 
 from msf3d_minimal.constants import ATTRIBUTES, CLASSES
 
@@ -90,15 +96,22 @@ class GroundTruth:
         return self.boxes.tokens
 
 
-def read_json(path: str | Path) -> dict:
-    """json.load with a clear error naming the file."""
+def read_json(path: str | Path):
+    """Parse a JSON file, with a clear error naming it. Uses orjson when installed (several
+    times faster on big submissions, same floats), falling back to Python's json for what only
+    that accepts (bare NaN / Infinity, as the devkit writes them)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: file not found")
+    data = path.read_bytes()
+    if orjson is not None:
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
     try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
+        return json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
 
 
@@ -130,37 +143,37 @@ def _column(boxes: list, key: str, width: int, where: str, dtype=np.float64) -> 
 
 _GEOMETRY = ("translation", "size", "rotation", "velocity")
 _WIDTHS = (3, 3, 4, 2)
-_get_geometry = operator.itemgetter(*_GEOMETRY)
 
 
-def _geometry(boxes: list, where: str) -> np.ndarray:
-    """[N, 12] float64 of translation, size, rotation, velocity: one flat list, one array
-    (several times faster than one array per field); the slow path names the bad box."""
+def _geometry(fields: tuple, boxes: list, where: str) -> tuple:
+    """(translation [N, 3], size [N, 3], rotation [N, 4], velocity [N, 2]) float64 from the
+    per-box field values: one flat iterator into one array (several times faster than one per
+    field); the slow path names the first bad box."""
+    n = len(boxes)
     try:
-        fields = [_get_geometry(b) for b in boxes]
-        lens = [len(c) for f in fields for c in f]
-        flat = np.array([x for f in fields for c in f for x in c])
-        if lens == list(_WIDTHS) * len(boxes) and flat.dtype.kind in "fi":
-            return flat.astype(np.float64).reshape(len(boxes), 12)
-    except (KeyError, TypeError, ValueError):
+        lens = np.fromiter(map(len, chain.from_iterable(fields)), np.int64, count=4 * n)
+        if (lens.reshape(4, n) == np.array(_WIDTHS)[:, None]).all():
+            items = chain.from_iterable(chain.from_iterable(fields))
+            flat = np.fromiter(items, np.float64, count=sum(_WIDTHS) * n)
+            cuts = np.cumsum([0, *(n * w for w in _WIDTHS)])
+            return tuple(flat[a:b].reshape(n, w) for a, b, w in zip(cuts[:-1], cuts[1:], _WIDTHS))
+    except (TypeError, ValueError):
         pass
     for key, width in zip(_GEOMETRY, _WIDTHS):
         _column(boxes, key, width, where)  # raises with the first bad box named
     raise ValueError(f"{where}: translation/size/rotation/velocity must be numbers")
 
 
-def _lookup(boxes, key, index, where, tokens, sample, allowed) -> np.ndarray:
-    """int64 [N] codes of a name field; a clear error on a missing or unknown name."""
+def _lookup(values, key, index, where, tokens, sample, allowed) -> np.ndarray:
+    """int64 [N] codes of a name field; a clear error on an unknown name."""
     try:
-        return np.array([index[b[key]] for b in boxes], dtype=np.int64)
+        return np.fromiter(map(index.__getitem__, values), dtype=np.int64, count=len(values))
     except (KeyError, TypeError):
         pass
-    for i, b in enumerate(boxes):
-        if not isinstance(b, dict) or key not in b:
-            raise ValueError(f"{where}: box {i} of sample {tokens[sample[i]]} misses '{key}'")
-        if not isinstance(b[key], str) or b[key] not in index:
+    for i, v in enumerate(values):
+        if not isinstance(v, str) or v not in index:
             raise ValueError(
-                f"{where}: box {i} of sample {tokens[sample[i]]} has unknown {key} {b[key]!r}; "
+                f"{where}: box {i} of sample {tokens[sample[i]]} has unknown {key} {v!r}; "
                 f"expected one of {allowed}"
             )
     raise AssertionError("unreachable")
@@ -197,25 +210,33 @@ def boxes_from_results(
             )
         lists.append(lst)
     counts = np.array([len(lst) for lst in lists], dtype=np.int64)
-    boxes = [b for lst in lists for b in lst]
+    boxes = list(chain.from_iterable(lists))
     sample = np.repeat(np.arange(len(tokens), dtype=np.int64), counts)
     n = len(boxes)
-    label = _lookup(boxes, "detection_name", _CLASS_INDEX, where, tokens, sample, list(CLASSES))
-    attr = _lookup(boxes, "attribute_name", _ATTR_INDEX, where, tokens, sample, ["", *ATTRIBUTES])
+    # one C-level pass pulls every field of every box (missing key -> the slow path names it)
+    keys = ("sample_token", *_GEOMETRY, "detection_name", "attribute_name",
+            "num_pts" if is_gt else "detection_score")  # fmt: skip
     try:
-        stoks = [b["sample_token"] for b in boxes]
+        cols = list(zip(*map(operator.itemgetter(*keys), boxes))) if n else [()] * len(keys)
     except (KeyError, TypeError):
-        _column(boxes, "sample_token", 0, where, dtype=object)  # raises with the box named
+        for i, b in enumerate(boxes):
+            missing = [k for k in keys if not isinstance(b, dict) or k not in b]
+            if missing:
+                raise ValueError(
+                    f"{where}: box {i} of sample {tokens[sample[i]]} misses '{missing[0]}'"
+                ) from None
         raise
+    stoks, tr, sz, rot, vel, names, attrs, last = cols
+    label = _lookup(names, "detection_name", _CLASS_INDEX, where, tokens, sample, list(CLASSES))
+    attr = _lookup(attrs, "attribute_name", _ATTR_INDEX, where, tokens, sample, ["", *ATTRIBUTES])
     expected = [t for t, c in zip(tokens, counts.tolist()) for _ in range(c)]
-    if stoks != expected:
-        i = next(i for i, (a, b) in enumerate(zip(stoks, expected)) if a != b)
+    if list(stoks) != expected:
+        i = next(i for i, (x, y) in enumerate(zip(stoks, expected)) if x != y)
         raise ValueError(
             f"{where}: box {i} is listed under sample {expected[i]} but its sample_token "
             f"is {stoks[i]!r}"
         )
-    geo = _geometry(boxes, where)  # (N, 12): translation, size, rotation, velocity
-    translation, size, rotation, velocity = geo[:, 0:3], geo[:, 3:6], geo[:, 6:10], geo[:, 10:12]
+    translation, size, rotation, velocity = _geometry((tr, sz, rot, vel), boxes, where)
     for key, arr in (("translation", translation), ("size", size), ("rotation", rotation)):
         _check_finite(arr, key, where, tokens, sample)
     if np.any(size <= 0):
@@ -223,11 +244,11 @@ def boxes_from_results(
         raise ValueError(f"{where}: box {i} of sample {tokens[sample[i]]} has size <= 0")
     if is_gt:
         score = np.full(n, -1.0)
-        num_pts = _column(boxes, "num_pts", 0, where, dtype=np.int64) if n else np.zeros(0, int)
+        num_pts = _numbers(last, "num_pts", boxes, where, np.int64)
     else:
-        score = _column(boxes, "detection_score", 0, where) if n else np.zeros(0)
+        score = _numbers(last, "detection_score", boxes, where, np.float64)
         _check_finite(score, "detection_score", where, tokens, sample)
-        has_pts = [("num_pts" in b) for b in boxes]
+        has_pts = list(map(dict.__contains__, boxes, repeat("num_pts")))
         num_pts = np.full(n, -1, dtype=np.int64)
         if any(has_pts):
             idx = np.nonzero(has_pts)[0]
@@ -236,6 +257,17 @@ def boxes_from_results(
         list(tokens), sample, translation, size, rotation, velocity, label, score, attr,
         num_pts.astype(np.int64),
     )  # fmt: skip
+
+
+def _numbers(values: tuple, key: str, boxes: list, where: str, dtype) -> np.ndarray:
+    """[N] array of one scalar field; the slow path names the first bad box."""
+    try:
+        out = np.array(values, dtype=dtype)
+        if out.shape == (len(boxes),):
+            return out
+    except (TypeError, ValueError):
+        pass
+    return _column(boxes, key, 0, where, dtype=dtype)
 
 
 def _need(d, keys, where):

@@ -4,11 +4,15 @@ python tests/benchmarks/bench_metric.py [--quick]
 Full: 500 samples x ~300 predictions (the task's size); --quick: 60 samples x ~100.
 Both run in this same invocation on the same files: ours in-process (reading the JSON files,
 validating, filtering, matching, curves, summary), the devkit in its own venv
-(tests/devkit_eval_gtjson.py, timed inside that process over the same steps). Two ratios: from the files (both include parsing the JSON, which is the same
-json module on both sides and bounds the ratio), and in memory (parsed JSON -> metrics: ours
-calls evaluate on the dicts, the devkit's time minus its json.load of the same files). The machine is
-shared, so absolute seconds are noisy; the ratio is measured in one run. The numbers of both
-are compared too (max abs difference), so a fast but wrong result cannot pass unnoticed.
+(tests/devkit_eval_gtjson.py, timed inside that process over the same steps).
+
+Two ratios: from the files (both sides include parsing the JSON with Python's json module,
+which alone takes a large share of our time and bounds this ratio), and in memory (parsed
+JSON -> metrics, the metric's own work: ours calls evaluate on the dicts; the devkit's time
+minus a json.load of the same files in its process). Predictions carry no NaN velocity (a
+detector's export has none; the GT has NaN velocities). The machine is shared, so both sides
+take the best of N runs and the ratio comes from one invocation. The numbers of both are
+compared too (max abs difference), so a fast but wrong result cannot pass unnoticed.
 """
 
 from __future__ import annotations
@@ -53,37 +57,48 @@ def max_diff(a, b) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small inputs, well under a minute")
+    ap.add_argument("--repeat", type=int, default=None, help="best of N runs (default 2, quick 1)")
     args = ap.parse_args()
+    repeat = args.repeat or (1 if args.quick else 2)
     samples, fps, gts = (60, 90, 10) if args.quick else (500, 275, 30)
     gt, sub = random_case(0, num_samples=samples, max_gt=gts, preds_per_gt=1.0,
-                          false_positives=fps, score_decimals=3, exact_false_positives=True)  # fmt: skip
+                          false_positives=fps, score_decimals=3, exact_false_positives=True,
+                          pred_nan_velocity=0.0)  # fmt: skip
     n_pred = sum(len(v) for v in sub["results"].values())
+    py = devkit_python()
     with tempfile.TemporaryDirectory() as tmp:
         gp, rp = Path(tmp) / "gt.json", Path(tmp) / "results.json"
         gp.write_text(json.dumps(gt))
         rp.write_text(json.dumps(sub))
-        t0 = time.perf_counter()
-        summary, details = evaluate_with_details(gp, rp)  # from the files
-        ours = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        gt_d, sub_d = json.loads(gp.read_text()), json.loads(rp.read_text())
-        t1 = time.perf_counter()
-        evaluate_with_details(gt_d, sub_d)  # from parsed JSON (as after each training epoch)
-        ours_mem = time.perf_counter() - t1
-        ours_json = t1 - t0
-        py = devkit_python()
+        ours = ours_mem = ours_json = dk = dk_mem = dk_json = math.inf
+        for _ in range(repeat):  # best of N on both sides: the machine is shared
+            t0 = time.perf_counter()
+            summary, details = evaluate_with_details(gp, rp)  # from the files
+            ours = min(ours, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            gt_d, sub_d = json.loads(gp.read_text()), json.loads(rp.read_text())
+            t1 = time.perf_counter()
+            evaluate_with_details(gt_d, sub_d)  # from parsed JSON (as after each training epoch)
+            ours_mem, ours_json = min(ours_mem, time.perf_counter() - t1), min(ours_json, t1 - t0)
+            if py is not None:
+                man = Path(tmp) / "man.json"
+                man.write_text(
+                    json.dumps([{"gt": str(gp), "results": str(rp), "out": f"{tmp}/dk"}])
+                )
+                cmd = [str(py), str(ROOT / "tests/devkit_eval_gtjson.py"), str(man), "--time-json"]
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+                total = float(out.split("devkit_seconds")[1].split()[0])
+                parse = float(out.split("devkit_json_seconds")[1].split()[0])
+                dk, dk_json, dk_mem = (
+                    min(dk, total),
+                    min(dk_json, parse),
+                    min(dk_mem, total - parse),
+                )
         rows = [f"| msf3d_minimal.eval | {samples} | {n_pred} | {ours:.3f} | {ours_mem:.3f} | "
                 f"{ours_json:.3f} | 1.0 | 1.0 |"]  # fmt: skip
         if py is None:
             print("devkit venv missing (bash tools/setup_devkit.sh): reference not timed")
         else:
-            man = Path(tmp) / "man.json"
-            man.write_text(json.dumps([{"gt": str(gp), "results": str(rp), "out": f"{tmp}/dk"}]))
-            out = subprocess.run([str(py), str(ROOT / "tests/devkit_eval_gtjson.py"), str(man), "--time-json"],
-                                 capture_output=True, text=True, check=True).stdout  # fmt: skip
-            dk = float(out.split("devkit_seconds")[1].split()[0])
-            dk_json = float(out.split("devkit_json_seconds")[1].split()[0])
-            dk_mem = dk - dk_json
             ref = json.loads(Path(f"{tmp}/dk/metrics_summary.json").read_text())
             refd = json.loads(Path(f"{tmp}/dk/metrics_details.json").read_text())
             diff = max(max_diff(json.loads(json.dumps(summary)), ref),
@@ -93,6 +108,7 @@ def main() -> None:
                 f"{dk_json:.3f} | {dk / ours:.1f} | {dk_mem / ours_mem:.1f} |"
             )
             print(f"max abs difference of all summary/details numbers: {diff:.3g}")
+    print(f"best of {repeat} run(s) per side")
     print("| implementation | samples | predictions | s from files | s in memory | s json.load "
           "| devkit / ours (files) | devkit / ours (in memory) |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
