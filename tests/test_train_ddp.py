@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-import torch
 from conftest import DATA_SAMPLES, ROOT
 
-from msf3d_minimal.config import preset
 from msf3d_minimal.train import (
     load_checkpoint,
 )
@@ -26,34 +24,10 @@ def _version(root=DATAROOT) -> str:
     return names[0]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a loaded 2-core machine two OpenMP threads make the many small
-    ops of the tiny model ~5x slower (measured), and results do not depend on it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _small(**kw):
-    """Tiny preset cut down further so that a step takes well under a second on 2 cores."""
-    cfg = preset(
-        "tiny",
-        head__num_queries=30,
-        head__num_layers=2,
-        data__image_scale=0.18,
-        train__warmup_iters=2,
-        train__epochs=2,
-        train__batch_size=1,
-    )
-    for k, v in kw.items():
-        cfg.set(k.replace("__", "."), v)
-    return cfg
-
-
-def _weights_equal(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def test_ddp_two_gloo_processes(tmp_path):
@@ -65,7 +39,7 @@ def test_ddp_two_gloo_processes(tmp_path):
         "--nproc-per-node",
         "2",
         "--master-port",
-        "29531",
+        str(_free_port()),
         "-m",
         "msf3d_minimal",
         "train",

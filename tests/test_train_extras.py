@@ -51,10 +51,6 @@ def _small(**kw):
     return cfg
 
 
-def _weights_equal(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-
-
 def test_per_epoch_validation_and_distillation(tmp_path):
     torch.manual_seed(0)
     cfg = _small(train__epochs=1)

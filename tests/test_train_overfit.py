@@ -40,26 +40,6 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-def _small(**kw):
-    """Tiny preset cut down further so that a step takes well under a second on 2 cores."""
-    cfg = preset(
-        "tiny",
-        head__num_queries=30,
-        head__num_layers=2,
-        data__image_scale=0.18,
-        train__warmup_iters=2,
-        train__epochs=2,
-        train__batch_size=1,
-    )
-    for k, v in kw.items():
-        cfg.set(k.replace("__", "."), v)
-    return cfg
-
-
-def _weights_equal(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-
-
 def test_one_sample_overfit():
     seed_everything(0)
     cfg = preset(
