@@ -195,3 +195,30 @@ def test_wrong_image_size_and_bad_args(root, tmp_path):
         NuScenesDataset(dst, VERSION, image_scale=0)
     with pytest.raises(KeyError, match="unknown split 'tran'"):
         NuScenesDataset(dst, VERSION, split="tran")
+
+
+def test_data_samples_with_tiny_config():
+    """The committed data_samples feed the tiny preset: 800x450 images at 0.36 -> 288x162."""
+    from conftest import DATA_SAMPLES
+
+    versions = sorted(p.parent.name for p in DATA_SAMPLES.glob("*/sample.json"))
+    if not versions:
+        pytest.skip(f"no nuScenes tables under {DATA_SAMPLES} yet")
+    cfg = preset("tiny")
+    train = NuScenesDataset.from_config(cfg, DATA_SAMPLES, versions[0], split="train")
+    val = NuScenesDataset.from_config(cfg, DATA_SAMPLES, versions[0], split="val")
+    assert len(train) > 0 and len(val) > 0 and not set(train.sample_tokens) & set(val.sample_tokens)
+    it = train[0]
+    assert it["images"].shape == (6, 3, 162, 288) and it["img_shape"] == (162, 288)
+    assert 25_000 <= len(it["points"]) <= 40_000 * (cfg.data.num_sweeps + 1)
+    assert len(it["gt_boxes"]) > 0 and it["gt_labels"].max() < len(CLASSES)
+    # filtered GT lie in pc_range and every kept box has points
+    lo, hi = torch.tensor(cfg.data.pc_range[:3]), torch.tensor(cfg.data.pc_range[3:])
+    assert ((it["gt_boxes"][:, :3] > lo) & (it["gt_boxes"][:, :3] < hi)).all()
+    t = train.tables
+    assert all(
+        t.get("sample_annotation", a)["num_lidar_pts"]
+        + t.get("sample_annotation", a)["num_radar_pts"]
+        > 0
+        for a in it["gt_tokens"]
+    )
