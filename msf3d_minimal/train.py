@@ -40,6 +40,7 @@ import os
 import random
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -338,16 +339,14 @@ def to_device(batch, device):
 # ---------------------------------------------------------------------------------------
 
 
+@dataclass
 class Context:
-    """Where this process runs: ``rank``, ``world_size``, ``local_rank``, ``device``."""
+    """Where this process runs."""
 
-    def __init__(self, rank: int, world_size: int, local_rank: int, device: torch.device):
-        self.rank, self.world_size, self.local_rank, self.device = (
-            rank,
-            world_size,
-            local_rank,
-            device,
-        )
+    rank: int  # global rank (0 under a single process)
+    world_size: int  # number of processes
+    local_rank: int  # rank on this machine (the GPU index on CUDA)
+    device: torch.device
 
     @property
     def main(self) -> bool:
