@@ -47,6 +47,17 @@ def sigmoid_focal_loss(
     return loss
 
 
+def focal_cost_table(
+    logits: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0, eps: float = 1e-12
+) -> torch.Tensor:
+    """Per-class focal matching cost: [..., C] -> [..., C], entry c = the cost of calling the
+    query "class c" (see `focal_cost`, which picks the GT classes' columns out of this table)."""
+    p = logits.sigmoid()
+    neg = (1 - alpha) * p.pow(gamma) * -(1 - p + eps).log()  # cost of "background"
+    pos = alpha * (1 - p).pow(gamma) * -(p + eps).log()  # cost of "this class"
+    return pos - neg
+
+
 def focal_cost(
     logits: torch.Tensor,
     labels: torch.Tensor,
@@ -67,13 +78,7 @@ def focal_cost(
     Returns:
         [B, Q, M] (or [Q, M]) cost.
     """
-    squeeze = logits.dim() == 2
-    if squeeze:
-        logits, labels = logits[None], labels[None]
-    p = logits.sigmoid()  # (B, Q, C)
-    neg = (1 - alpha) * p.pow(gamma) * -(1 - p + eps).log()  # (B, Q, C) cost of "background"
-    pos = alpha * (1 - p).pow(gamma) * -(p + eps).log()  # (B, Q, C) cost of "this class"
-    b, q, _ = logits.shape
-    index = labels[:, None, :].expand(b, q, labels.shape[-1])  # (B, Q, M)
-    cost = pos.gather(2, index) - neg.gather(2, index)  # (B, Q, M)
-    return cost[0] if squeeze else cost
+    table = focal_cost_table(logits, alpha, gamma, eps)  # (B, Q, C) or (Q, C)
+    if logits.dim() == 2:
+        return table[:, labels]  # (Q, M)
+    return torch.stack([t[:, lab] for t, lab in zip(table, labels)])  # (B, Q, M)

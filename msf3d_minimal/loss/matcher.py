@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from msf3d_minimal.loss.focal import focal_cost
+from msf3d_minimal.loss.focal import focal_cost_table
 
 
 class HungarianMatcher:
@@ -89,10 +89,16 @@ class HungarianMatcher:
         Returns:
             [B, Q, M] float cost.
         """
-        cls = focal_cost(cls_logits, gt_labels, self.alpha, self.gamma, self.eps)  # (B, Q, M)
+        table = focal_cost_table(cls_logits, self.alpha, self.gamma, self.eps)  # (B, Q, C)
+        # Picking the GT classes' columns as a product with the one-hot labels is exact (one
+        # term of 1 * x, the others 0 * finite) and much faster than a gather over (B, Q, M).
+        onehot = torch.nn.functional.one_hot(gt_labels, table.shape[-1]).to(table)  # (B, M, C)
         d = self.box_dims
-        box = torch.cdist(box_code[..., :d], gt_code[..., :d].to(box_code.dtype), p=1)
-        return self.cls_weight * cls + self.bbox_weight * box  # (B, Q, M)
+        box = torch.cdist(box_code[..., :d], gt_code[..., :d].to(box_code.dtype), p=1)  # (B, Q, M)
+        # bbox_weight * box + cls_weight * table @ onehot^T, in one fused call
+        return torch.baddbmm(
+            box, table, onehot.transpose(1, 2), beta=self.bbox_weight, alpha=self.cls_weight
+        )  # (B, Q, M)
 
     def cost(self, cls_logits, box_code, gt_labels, gt_code) -> torch.Tensor:
         """The [Q, M] cost matrix of one sample (arguments as in `__call__`)."""

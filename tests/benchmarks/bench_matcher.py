@@ -13,7 +13,9 @@
    grid); the table says which was used. The stand-in backbones are cheaper than the real
    ones, so the share measured with them is an upper bound.
 
-Part 1 uses random tensors of the right shapes (timings hardly depend on content; the scipy
+One torch thread by default (``--threads``): on a shared 2-core machine, two OpenMP threads
+per process oversubscribe the cores and small ops get 10-100x slower, which would distort the
+ratios. Part 1 uses random tensors of the right shapes (timings hardly depend on content; the scipy
 solver a little). Timings on a shared CPU are noisy: compare the ratios of one run.
 
     python tests/benchmarks/bench_matcher.py [--quick]
@@ -71,10 +73,15 @@ def bench_matching(repeat: int) -> list[tuple[str, float]]:
         for layer in range(num_layers):
             matcher(cls_logits[layer, 0], box_code[layer, 0], labels[0], codes[0])
 
+    pad_labels = labels[0][None].repeat(num_layers, 1)  # (6, M), as match_batch pads them
+    pad_codes = codes[0][None].repeat(num_layers, 1, 1)  # (6, M, 10)
+
     def batched_cost():
-        pad_labels = labels[0][None].expand(num_layers, m)
-        pad_codes = codes[0][None].expand(num_layers, m, 10)
         matcher.cost_batched(cls_logits[:, 0], box_code[:, 0], pad_labels, pad_codes)
+
+    def per_layer_costs():
+        for layer in range(num_layers):
+            matcher.cost(cls_logits[layer, 0], box_code[layer, 0], labels[0], codes[0])
 
     costs = [matcher.cost(cls_logits[i, 0], box_code[i, 0], labels[0], codes[0]) for i in range(6)]
     costs = [c.double().numpy() for c in costs]
@@ -89,7 +96,8 @@ def bench_matching(repeat: int) -> list[tuple[str, float]]:
     ref = timeit(per_layer_calls, repeat)
     return [
         ("6 per-layer matcher calls (reference)", ref),
-        ("batched cost, 6 layers", timeit(batched_cost, repeat)),
+        ("6 per-layer cost matrices", timeit(per_layer_costs, repeat)),
+        ("batched cost, 6 layers in one call", timeit(batched_cost, repeat)),
         ("6 scipy assignments", timeit(assignments_only, repeat)),
         (
             "SetCriterion.match (batched cost + 6 assignments)",
@@ -234,14 +242,18 @@ def main():
     parser.add_argument(
         "--quick", action="store_true", help="few repeats, one cold training step (CI smoke run)"
     )
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args()
     seed_everything(0)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     repeat = 3 if args.quick else 15
 
     rows = bench_matching(repeat)
     ref = rows[0][1]
-    print("## Matching, 1 sample x 6 layers, 900 queries x 100 GT (CPU, median of", repeat, ")")
+    print(
+        f"## Matching, 1 sample x 6 layers, 900 queries x 100 GT "
+        f"(CPU, {args.threads} thread(s), median of {repeat})"
+    )
     print()
     print("| step | ms | ratio to per-layer calls |")
     print("|---|---:|---:|")
