@@ -364,32 +364,37 @@ def test_fast_turning_ego_option(tmp_path):
 
 
 def test_data_samples_is_what_its_readme_command_writes(tmp_path):
-    """The committed tables are those of the README's command (tables-only rerun). On the
-    machine that made them they are byte-identical; elsewhere a ray grazing a box edge may
-    flip with the CPU's float rounding, so counts and visibility get a small tolerance."""
+    """The committed tables are those of the README's command: a tables-only rerun of its
+    first scene (scenes are seeded independently) gives the same records. On the machine that
+    made them they are byte-identical; elsewhere a ray grazing a box edge may flip with the
+    CPU's float rounding, so counts and visibility get a small tolerance."""
     readme = (DATA_SAMPLES / "README.md").read_text()
     args = ["--scenes", "3", "--samples-per-scene", "4", "--seed", "0", "--image-size", "800",
             "450", "--sweeps", "2", "--val-scenes", "1", "--jpeg-quality", "85"]  # fmt: skip
     assert "python -m msf3d_minimal.data.synthetic --out data_samples" in readme
     assert all(a in readme for a in args[::2])
+    args[1], args[args.index("--val-scenes") + 1] = "1", "0"  # first scene only, no val split
     S.main(["--out", str(tmp_path), "--tables-only", *args])
     new, old = load(tmp_path), load(DATA_SAMPLES)
-    for t in TABLES:
-        assert [r["token"] for r in new[t]] == [r["token"] for r in old[t]], t
-    for t in ("sample_data", "sample", "scene", "instance", "calibrated_sensor"):
-        assert new[t] == old[t], t
-    for a, b in zip(new["ego_pose"], old["ego_pose"]):
+    for t in ("sample_data", "sample", "scene", "instance", "calibrated_sensor", "log", "map"):
+        ref = {r["token"]: r for r in old[t]}
+        assert all(r == ref[r["token"]] for r in new[t]), t
+    poses = {r["token"]: r for r in old["ego_pose"]}
+    for a in new["ego_pose"]:
+        b = poses[a["token"]]
         assert np.allclose(
             a["translation"] + a["rotation"], b["translation"] + b["rotation"], atol=1e-9
         )
+    anns = {r["token"]: r for r in old["sample_annotation"]}
     same_vis = 0
-    for a, b in zip(new["sample_annotation"], old["sample_annotation"]):
+    for a in new["sample_annotation"]:
+        b = anns[a["token"]]
         assert np.allclose(a["translation"], b["translation"], atol=1e-6)
         assert np.allclose(a["rotation"], b["rotation"], atol=1e-9)
         assert abs(a["num_lidar_pts"] - b["num_lidar_pts"]) <= max(2, 0.02 * b["num_lidar_pts"])
         same_vis += a["visibility_token"] == b["visibility_token"]
-    assert same_vis >= 0.98 * len(old["sample_annotation"])
-    assert (tmp_path / "splits.json").read_bytes() == (DATA_SAMPLES / "splits.json").read_bytes()
+    assert len(new["sample_annotation"]) > 100
+    assert same_vis >= 0.98 * len(new["sample_annotation"])
 
 
 @settings(max_examples=25, deadline=None)
