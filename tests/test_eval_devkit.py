@@ -1,8 +1,9 @@
 """msf3d_minimal.eval against the official nuscenes-devkit 1.2.0, number for number.
 
 Many random GT.json cases (ties in scores, empty samples, classes without GT, NaN velocities,
-barriers flipped by pi, boxes exactly at the class-range boundary, num_pts == 0, bike racks,
-official and custom split ordering, no prediction / no GT at all) are evaluated by our CLI
+barriers flipped by pi, boxes exactly at the class-range boundary, num_pts == 0, bike racks
+(axis-aligned with cycles on their faces, and turned), roll/pitch, non-unit and all-zero
+quaternions, official and custom split ordering, no prediction / no GT at all) are evaluated by our CLI
 writer and by tests/devkit_eval_gtjson.py in the devkit's venv; every key of
 metrics_summary.json and metrics_details.json except eval_time must agree within 1e-9, in the
 same key order, with NaN in the same places. The database mode is compared on synthetic
@@ -20,7 +21,7 @@ import pytest
 from conftest import ROOT, devkit_python, need_reference
 
 from msf3d_minimal.eval import evaluate_with_details
-from msf3d_minimal.eval.cases import random_case
+from msf3d_minimal.eval.cases import random_case, tilt_case
 from msf3d_minimal.eval.io import dumps
 from msf3d_minimal.eval.metric import NO_BOX_NOTE
 
@@ -83,6 +84,11 @@ def devkit_runs(tmp_path_factory):
     for name, kw in case_specs():
         gt, sub = random_case(**kw)
         cases.append((name, gt, sub))
+    for seed in range(300, 308):  # roll/pitch, non-unit and zero quaternions, turned racks
+        gt, sub = tilt_case(
+            *random_case(seed, classes=("bicycle", "barrier", "car", "truck")), seed
+        )
+        cases.append((f"tilted{seed}", gt, sub))
     # no box at all: no prediction in any sample / no GT box (the devkit crashes on both)
     gt, sub = random_case(seed=200)
     cases.append(
@@ -113,7 +119,7 @@ def test_devkit_equal_on_random_cases(devkit_runs):
         m = max(diffs)
         assert m[0] <= TOL, f"{m[1]}: differs by {m[0]}"
         worst, compared = max(worst, m[0]), compared + 1
-    assert compared >= 30
+    assert compared >= 38
     print(f"{compared} cases, max abs difference {worst:.3g}")
 
 

@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from msf3d_minimal.eval import evaluate, evaluate_with_details
 from msf3d_minimal.eval.__main__ import main as eval_main
@@ -245,3 +247,33 @@ def test_plots_and_table(tmp_path):
     assert len(paths) == 10 and all(p.stat().st_size > 1000 for p in paths)
     table = format_table(s)
     assert "| car | 0.750 |" in table and "NDS" in table
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 10_000), dx=st.integers(-300, 300), dy=st.integers(-300, 300))
+def test_properties_translation_invariance_and_ranges(seed, dx, dy):
+    """Moving the whole world (boxes, ego, racks) by an integer offset changes nothing; without
+    score ties the file order does not matter; every score lies in [0, 1]."""
+    from msf3d_minimal.eval.cases import random_case
+
+    gt, sub = random_case(seed, num_samples=6, score_decimals=None)
+    s = evaluate(gt, sub)
+    assert 0.0 <= s["nd_score"] <= 1.0 and 0.0 <= s["mean_ap"] <= 1.0
+
+    def move(b):
+        t = b["translation"]
+        return dict(b, translation=[t[0] + dx, t[1] + dy, t[2]])
+
+    gt2 = {"meta": gt["meta"],
+           "results": {k: [move(b) for b in v] for k, v in gt["results"].items()},
+           "samples": {k: {"ego_translation": move({"translation": v["ego_translation"]})["translation"],
+                           "bike_racks": [move(r) for r in v["bike_racks"]]}
+                       for k, v in gt["samples"].items()}}  # fmt: skip
+    sub2 = {
+        "meta": sub["meta"],
+        "results": {k: [move(b) for b in v] for k, v in sub["results"].items()},
+    }
+    s2 = evaluate(gt2, sub2)
+    assert s2["nd_score"] == pytest.approx(s["nd_score"], abs=1e-6)
+    reversed_sub = {"meta": sub["meta"], "results": dict(reversed(list(sub["results"].items())))}
+    assert evaluate(gt, reversed_sub)["nd_score"] == pytest.approx(s["nd_score"], abs=1e-12)

@@ -252,3 +252,34 @@ def perturb_submission(sub: dict, shift: float = 0.0, yaw: float = 0.0, size_sca
                 b["velocity"] = [0.0, 0.0]
             out[tok].append(b)
     return {"meta": dict(sub["meta"]), "results": out}
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])  # fmt: skip
+
+
+def tilt_case(gt: dict, sub: dict, seed: int) -> tuple[dict, dict]:
+    """Harder rotations for a case (in place, returned): small roll/pitch on every box, non-unit
+    quaternions (random scale), racks turned by a random yaw, and a few predictions with an
+    all-zero quaternion (yaw 0 by the devkit's rule)."""
+    rng = np.random.default_rng(seed)
+
+    def tilt(q):
+        axis = np.r_[rng.normal(0, 1, 2), 0.0]
+        ang = rng.normal(0, 0.1)
+        r = np.r_[np.cos(ang / 2), np.sin(ang / 2) * axis / max(np.linalg.norm(axis), 1e-9)]
+        return [float(v) for v in _qmul(np.array(q), r) * rng.uniform(0.5, 2.0)]
+
+    for boxes in gt["results"].values():
+        for b in boxes:
+            b["rotation"] = tilt(b["rotation"])
+    for s in gt["samples"].values():
+        for r in s["bike_racks"]:
+            r["rotation"] = yaw_quat(rng.uniform(-np.pi, np.pi))
+    for boxes in sub["results"].values():
+        for b in boxes:
+            b["rotation"] = [0.0, 0.0, 0.0, 0.0] if rng.random() < 0.03 else tilt(b["rotation"])
+    return gt, sub
