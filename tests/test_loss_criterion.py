@@ -215,9 +215,10 @@ def _free_port():
 
 
 def test_normaliser_is_averaged_across_two_gloo_processes():
-    manager = mp.Manager()
-    results = manager.dict()
-    mp.spawn(_ddp_worker, args=(2, _free_port(), results), nprocs=2, join=True)
+    with mp.Manager() as manager:
+        shared = manager.dict()
+        mp.spawn(_ddp_worker, args=(2, _free_port(), shared), nprocs=2, join=True)
+        results = dict(shared)
     for rank, n_local in enumerate([3, 1]):
         outputs, targets = (
             make_outputs(num_layers=1, b=1, seed=rank),
