@@ -73,3 +73,8 @@ def test_gt_json_written_with_bare_nan(root, tmp_path):
     assert "NaN" in text  # the truck's velocity
     v = np.array([b["velocity"] for bs in json.loads(text)["results"].values() for b in bs])
     assert v.shape == (16, 2) and np.isnan(v).sum() == 2
+
+
+def test_split_none_takes_every_sample(root):
+    gt = gt_from_tables(root, VERSION, None)
+    assert len(gt["results"]) == 6 and gt["meta"]["custom_split"] is True

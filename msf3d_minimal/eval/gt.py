@@ -70,13 +70,19 @@ def _velocity(tables, ann_token: str) -> list:
     return [float(v[0]), float(v[1])]
 
 
-def gt_from_tables(dataroot: str | Path, version: str, split: str) -> dict:
-    """GT.json dict for the samples of ``split``: {"meta", "results", "samples"}."""
+def gt_from_tables(dataroot: str | Path, version: str, split: str | None) -> dict:
+    """GT.json dict for the samples of ``split``: {"meta", "results", "samples"}.
+
+    ``split=None`` takes every sample of the tables (no devkit equivalent; treated as a custom
+    split: sample-table order, extra prediction tokens ignored)."""
     from msf3d_minimal.data.tables import NuScenesTables
 
     tables = NuScenesTables(str(dataroot), version)
-    scenes, custom = split_scenes(dataroot, version, split)
     scene_names = {s["token"]: s["name"] for s in tables.table("scene")}
+    if split is None:  # every sample, handled like a custom split
+        scenes, custom = list(scene_names.values()), True
+    else:
+        scenes, custom = split_scenes(dataroot, version, split)
     wanted = set(scenes)
     tokens = [s["token"] for s in tables.table("sample") if scene_names[s["scene_token"]] in wanted]
     if not tokens:
@@ -128,7 +134,7 @@ def gt_from_tables(dataroot: str | Path, version: str, split: str) -> dict:
     return {"meta": meta, "results": results, "samples": samples}
 
 
-def write_gt_json(dataroot: str | Path, version: str, split: str, out: str | Path) -> dict:
+def write_gt_json(dataroot: str | Path, version: str, split: str | None, out: str | Path) -> dict:
     """Write the GT.json of a split (atomically, NaN velocities as bare NaN); returns it."""
     gt = gt_from_tables(dataroot, version, split)
     atomic_write_text(out, json.dumps(gt))
