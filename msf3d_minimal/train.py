@@ -564,7 +564,7 @@ def train(
         f"on {ctx.device}, {iters_per_epoch} it/epoch x {cfg.train.epochs} epochs, "
         f"{n_params / 1e6:.2f} M parameters"
     )
-    t_last = time.perf_counter()
+    t_last, window = time.perf_counter(), []
     while epoch < cfg.train.epochs:
         sampler.set_epoch(epoch, skip=step_in_epoch * cfg.train.batch_size)
         for batch in loader:
@@ -581,16 +581,20 @@ def train(
             )
             step_in_epoch += 1
             global_step += 1
+            window.append(step)
             if global_step % log_every == 0 or step_in_epoch == iters_per_epoch or global_step == 1:
-                step = _mean_over_processes(step, ctx)
+                # mean of the steps since the last line (lr: the latest), over all processes
+                mean = {k: sum(w[k] for w in window) / len(window) for k in step}
+                mean = _mean_over_processes(dict(mean, lr=step["lr"]), ctx)
                 now = time.perf_counter()
-                step.update(step=global_step, epoch=epoch, time=now - t_last)
-                history["steps"].append(step)
+                sec_per_it = (now - t_last) / len(window)
+                mean.update(step=global_step, epoch=epoch, sec_per_it=sec_per_it)
+                history["steps"].append(mean)
                 say(
                     f"epoch {epoch + 1}/{cfg.train.epochs} it {step_in_epoch}/{iters_per_epoch}  "
-                    f"{_fmt(step)}  {now - t_last:.2f} s"
+                    f"{_fmt(mean)}  {sec_per_it:.2f} s/it"
                 )
-                t_last = now
+                t_last, window = now, []
             if ckpt_every and global_step % ckpt_every == 0:
                 checkpoint()
             if max_steps is not None and global_step >= max_steps:
@@ -611,6 +615,7 @@ def train(
                 f"mAP {metrics['mean_ap']:.4f}"
             )
         checkpoint()
+        t_last = time.perf_counter()  # s/it counts training only
     if ctx.world_size > 1:  # DDP keeps the replicas' parameters equal; check it, it is cheap
         # (BatchNorm running stats are not compared: DDP broadcasts rank 0's buffers at each
         # forward, so after the last step each process holds its own; rank 0's are saved.)
