@@ -77,6 +77,28 @@ def test_resume_is_bit_identical(tmp_path):
     ca, cb = load_checkpoint(full / "latest.pt"), load_checkpoint(part / "latest.pt")
     assert ca["scheduler"]["last_epoch"] == cb["scheduler"]["last_epoch"] == 4
     assert ca["progress"] == cb["progress"]
+    # a crash (no graceful save) during step 3: resume from the last --ckpt-every checkpoint
+    crash = tmp_path / "crash"
+
+    def crash_at_step_3(line):
+        if line.startswith("epoch 2/2 it 1/2"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(
+            cfg,
+            DATAROOT,
+            v,
+            crash,
+            device="cpu",
+            max_samples=2,
+            ckpt_every=1,
+            log_every=1,
+            log=crash_at_step_3,
+        )
+    assert load_checkpoint(crash / "latest.pt")["progress"]["global_step"] == 2
+    train(cfg, DATAROOT, v, crash, device="cpu", max_samples=2, resume=crash / "latest.pt")
+    assert _weights_equal(a, load_checkpoint(crash / "final.pt")["model"])
     with pytest.raises(ValueError, match="weights only"):  # final.pt is slim: not resumable
         train(cfg, DATAROOT, v, tmp_path / "x", device="cpu", resume=full / "final.pt")
 
