@@ -143,7 +143,10 @@ def crop_images(
     inside the image). Returns ``(cropped, lidar2img shifted by (-left, -top) or None)``."""
     h, w = images.shape[-2:]
     if not (0 <= top and 0 <= left and height > 0 and width > 0):
-        raise ValueError(f"crop ({top}, {left}, {height}, {width}) must be non-negative")
+        raise ValueError(
+            f"crop (top={top}, left={left}, height={height}, width={width}) needs top, left >= 0 "
+            "and height, width > 0"
+        )
     if top + height > h or left + width > w:
         raise ValueError(
             f"crop rows {top}:{top + height}, cols {left}:{left + width} exceed image {h} x {w}"
