@@ -199,6 +199,13 @@ def test_summary_structure_and_nan_written_bare(tmp_path):
     s = json.loads(text)
     assert list(s) == ["label_aps", "mean_dist_aps", "mean_ap", "label_tp_errors", "tp_errors",
                        "tp_scores", "nd_score", "eval_time", "cfg", "meta"]  # fmt: skip
+    assert eval_main(["--results", str(tmp_path / "r.json"), "--gt", str(tmp_path / "gt.json"),
+                      "--out", str(tmp_path / "out"), "--breakdowns"]) == 0  # fmt: skip
+    b = json.loads((tmp_path / "out" / "breakdowns.json").read_text())
+    assert b["distance"]["0-20"]["mAP"] == pytest.approx(1.0) and list(b["size"]) == [
+        "small",
+        "large",
+    ]
     d = json.loads((tmp_path / "out" / "metrics_details.json").read_text())
     assert len(d) == 40 and list(d)[0] == "car:0.5" and len(d["car:0.5"]["recall"]) == 101
 

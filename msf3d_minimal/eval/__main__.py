@@ -1,8 +1,9 @@
 """CLI: python -m msf3d_minimal.eval --results R.json (--gt GT.json | --dataroot D --version V
---split S) --out DIR [--plots]
+--split S) --out DIR [--plots] [--breakdowns]
 
 Writes DIR/metrics_summary.json and DIR/metrics_details.json (the official files, NaN as bare
-NaN, written atomically) and prints the metrics table. ``--write-gt FILE`` (database mode)
+NaN, written atomically) and prints the metrics table; ``--breakdowns`` adds breakdowns.json
+(mAP by ego distance and by object size, see `msf3d_minimal.eval.breakdown`). ``--write-gt FILE`` (database mode)
 also saves the GT.json of the split. Exit status 2 with a one-line message on bad input.
 """
 
@@ -13,7 +14,7 @@ import sys
 from pathlib import Path
 
 from msf3d_minimal.eval.gt import gt_from_tables
-from msf3d_minimal.eval.io import dumps
+from msf3d_minimal.eval.io import dumps, load_gt
 from msf3d_minimal.eval.metric import evaluate_with_details
 from msf3d_minimal.eval.table import format_table
 from msf3d_minimal.utils import atomic_write_text
@@ -34,6 +35,8 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--write-gt", help="database mode: also write the split's GT.json here")
     p.add_argument("--plots", action="store_true", help="also save PR and TP-error curves (PNG)")
+    p.add_argument("--breakdowns", action="store_true",
+                   help="also write breakdowns.json: mAP by ego distance and by object size")  # fmt: skip
     return p
 
 
@@ -58,6 +61,14 @@ def run(args: argparse.Namespace) -> dict:
         from msf3d_minimal.eval.plots import save_all
 
         save_all(details, summary, out / "plots")
+    if args.breakdowns:
+        from msf3d_minimal.eval.breakdown import map_by_distance, map_by_size
+
+        gt_set = load_gt(gt)
+        parts = {"distance": map_by_distance(gt_set, args.results),
+                 "size": map_by_size(gt_set, args.results)}  # fmt: skip
+        atomic_write_text(out / "breakdowns.json", dumps(parts))
+        summary = dict(summary, breakdowns=parts)
     return summary
 
 
@@ -70,6 +81,10 @@ def main(argv: list | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(format_table(summary))
+    for kind, buckets in summary.get("breakdowns", {}).items():
+        print(f"\n| {kind} | mAP | classes with GT |\n|---|---|---|")
+        for name, r in buckets.items():
+            print(f"| {name} | {r['mAP']:.4f} | {sum(1 for v in r['num_gt'].values() if v)} |")
     print(f"wrote {Path(args.out) / 'metrics_summary.json'} and metrics_details.json")
     return 0
 
