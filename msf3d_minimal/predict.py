@@ -67,7 +67,15 @@ def predict_dataset(model, dataset, layers=(-1,), batch_size: int = 1, log=print
 
     model.eval()
     device = next(model.parameters()).device
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
+    # own generator: a DataLoader iterator draws a seed, which must not move the global RNG
+    # (training calls this between epochs; dropout would see other random numbers)
+    loader = DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=False,
+        collate_fn=collate,
+        generator=torch.Generator(),
+    )
     out: dict = {}
     t0 = time.perf_counter()
     for batch in loader:

@@ -16,7 +16,7 @@ from msf3d_minimal.data import NuScenesDataset, collate
 from msf3d_minimal.eval.gt import gt_from_tables
 from msf3d_minimal.eval.io import load_gt, load_submission
 from msf3d_minimal.models import build_detector
-from msf3d_minimal.predict import decode_layers
+from msf3d_minimal.predict import decode_layers, predict_dataset
 from msf3d_minimal.train import save_checkpoint
 
 DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
@@ -106,3 +106,13 @@ def test_predict_rejects_a_foreign_checkpoint(tmp_path):
                 str(tmp_path / "r.json"),
             ]
         )
+
+
+def test_predicting_leaves_the_global_rng_alone():
+    """Training evaluates between epochs; that must not shift dropout's random numbers."""
+    cfg = preset("tiny", head__num_queries=10, head__num_layers=1, data__image_scale=0.18)
+    model = build_detector(cfg)
+    ds = NuScenesDataset.from_config(cfg, DATAROOT, _version(), split="val")
+    state = torch.get_rng_state()
+    predict_dataset(model, torch.utils.data.Subset(ds, [0]), log=lambda *a: None)
+    assert torch.equal(state, torch.get_rng_state())
