@@ -53,7 +53,7 @@ def compare(ours, ref, path="", acc=None) -> list:
 def case_specs():
     """(name, kwargs of random_case) covering the corners listed in the module docstring."""
     specs = []
-    for seed in range(24):
+    for seed in range(40):
         specs.append((f"random{seed}", dict(seed=seed, custom_split=seed % 3 == 2)))
     specs += [
         ("ties_all_equal", dict(seed=100, score_decimals=0)),  # scores 0.0 / 1.0 only
@@ -119,7 +119,7 @@ def test_devkit_equal_on_random_cases(devkit_runs):
         m = max(diffs)
         assert m[0] <= TOL, f"{m[1]}: differs by {m[0]}"
         worst, compared = max(worst, m[0]), compared + 1
-    assert compared >= 38
+    assert compared >= 54
     print(f"{compared} cases, max abs difference {worst:.3g}")
 
 
