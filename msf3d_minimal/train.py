@@ -609,7 +609,11 @@ def train(
             metrics = evaluate_split(
                 unwrap(model), cfg, dataroot, version, val_split, out_dir / f"val_epoch{epoch}"
             )
-            history["val"].append({"epoch": epoch, **metrics})
+            tp = {k: float(v) for k, v in metrics["tp_errors"].items()}
+            history["val"].append(
+                {"epoch": epoch, "nd_score": float(metrics["nd_score"]),
+                 "mean_ap": float(metrics["mean_ap"]), **tp}
+            )  # fmt: skip
             say(
                 f"epoch {epoch} val ({val_split}): NDS {metrics['nd_score']:.4f} "
                 f"mAP {metrics['mean_ap']:.4f}"

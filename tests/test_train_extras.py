@@ -12,6 +12,7 @@ from conftest import DATA_SAMPLES
 from msf3d_minimal.config import preset
 from msf3d_minimal.models import build_detector
 from msf3d_minimal.train import (
+    load_checkpoint,
     save_checkpoint,
     train,
 )
@@ -77,6 +78,8 @@ def test_per_epoch_validation_and_distillation(tmp_path):
     assert val["epoch"] == 1 and 0.0 <= val["nd_score"] <= 1.0
     assert any("val (val): NDS" in s for s in lines)
     assert (tmp_path / "run" / "val_epoch1" / "results.json").is_file()
+    # the checkpoint keeps the per-epoch metrics and still loads with weights_only=True
+    assert load_checkpoint(tmp_path / "run" / "latest.pt")["history"]["val"] == hist["val"]
 
 
 def test_teacher_needs_a_distill_weight(tmp_path):
