@@ -18,6 +18,8 @@ sample of the file. Velocity may be NaN (the database has NaN velocities too).
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import operator
@@ -26,11 +28,6 @@ from itertools import chain, repeat
 from pathlib import Path
 
 import numpy as np
-
-try:  # optional: a faster parser for big submissions
-    import orjson
-except ImportError:  # pragma: no cover
-    orjson = None
 
 from msf3d_minimal.constants import ATTRIBUTES, CLASSES
 
@@ -96,21 +93,30 @@ class GroundTruth:
         return self.boxes.tokens
 
 
+@contextlib.contextmanager
+def no_gc():
+    """Pause Python's cyclic garbage collector while building many small objects (JSON dicts,
+    per-box tuples): they hold no cycles, and the collector's repeated scans of the growing heap
+    would otherwise take about half of the parsing time of a large submission."""
+    was_on = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_on:
+            gc.enable()
+
+
 def read_json(path: str | Path):
-    """Parse a JSON file, with a clear error naming it. Uses orjson when installed (several
-    times faster on big submissions, same floats), falling back to Python's json for what only
-    that accepts (bare NaN / Infinity, as the devkit writes them)."""
+    """Parse a JSON file (Python's json: bare NaN accepted, as the devkit writes it), with a
+    clear error naming the file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: file not found")
     data = path.read_bytes()
-    if orjson is not None:
-        try:
-            return orjson.loads(data)
-        except orjson.JSONDecodeError:
-            pass
     try:
-        return json.loads(data)
+        with no_gc():
+            return json.loads(data)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
 
@@ -198,6 +204,11 @@ def boxes_from_results(
     ``attribute_name``; predictions need ``detection_score`` and ``attribute_name`` and may carry
     ``num_pts`` (the devkit reads it; default -1).
     """
+    with no_gc():
+        return _boxes_from_results(results, tokens, where, is_gt, check_limit)
+
+
+def _boxes_from_results(results, tokens, where, is_gt, check_limit) -> BoxSet:
     lists = []
     for tok in tokens:
         lst = results[tok]

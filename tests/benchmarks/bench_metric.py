@@ -6,8 +6,9 @@ Both run in this same invocation on the same files: ours in-process (reading the
 validating, filtering, matching, curves, summary), the devkit in its own venv
 (tests/devkit_eval_gtjson.py, timed inside that process over the same steps).
 
-Two ratios: from the files (both sides include parsing the JSON with Python's json module,
-which alone takes a large share of our time and bounds this ratio), and in memory (parsed
+Two ratios: from the files (both sides include parsing the JSON with Python's json module --
+ours pauses the garbage collector meanwhile -- which alone is about half of our time and bounds
+this ratio; the "json.load" column is a plain json.load of the two files), and in memory (parsed
 JSON -> metrics, the metric's own work: ours calls evaluate on the dicts; the devkit's time
 minus a json.load of the same files in its process). Predictions carry no NaN velocity (a
 detector's export has none; the GT has NaN velocities). The machine is shared, so both sides
