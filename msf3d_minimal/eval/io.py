@@ -1,16 +1,17 @@
 """Reading and validating submissions and ground truth into flat numpy box arrays.
 
 Both a submission (`{"meta", "results"}`) and a GT.json (`{"meta", "results", "samples"}`,
-see DESIGN.md "Metric") become a `BoxSet`: one row per box, boxes of sample 0 first, then
-sample 1, ..., each sample's boxes in list order. That order is the official tool's order
-(it decides score ties), so it is kept exactly.
+see DESIGN.md "Metric") become a `BoxSet`: one row per box, sample by sample, each sample's
+boxes in list order; for a submission the samples come in the file's order (official split) or
+the split's order (custom split), and ``sample`` indexes the GT's token list. That order is the
+official tool's order (it decides score ties), so it is kept exactly.
 
 Boxes are nuScenes global boxes: translation [x, y, z] (center, m), size [w, l, h] (m),
 rotation [w, x, y, z], velocity [vx, vy] (m/s).
 
 Departures from the official loader (nuscenes-devkit 1.2.0), all stricter, never different
-numbers on valid input: a missing ``detection_score`` or ``meta`` is an error (the devkit
-defaults the score to -1); translation, size, rotation and score must be finite (the devkit
+numbers on valid input: a missing ``detection_score`` is an error (the devkit defaults the
+score to -1); translation, size, rotation and score must be finite (the devkit
 only rejects NaN) and sizes > 0 (the devkit asserts this only for matched pairs); a box's
 ``sample_token`` must equal the key it is listed under; the 500-box limit is checked on every
 sample of the file. Velocity may be NaN (the database has NaN velocities too).
