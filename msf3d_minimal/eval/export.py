@@ -18,6 +18,9 @@ class default (car / truck / trailer / construction_vehicle vehicle.parked, bus
 vehicle.moving, pedestrian pedestrian.moving, bicycle / motorcycle cycle.without_rider,
 traffic_cone / barrier '').
 
+Running a model over a whole split is `msf3d_minimal.predict.predict_split` (the CLI's
+``predict``), which builds its submission here.
+
 A sample may carry at most 500 boxes (the official limit); more raise an error instead of being
 cut silently. Files are written atomically.
 """
@@ -153,30 +156,6 @@ def build_submission(samples: list[dict], modality: str) -> dict:
             tok, smp["boxes"], smp["scores"], smp["labels"], smp["lidar2ego"], smp["ego2global"]
         )
     return {"meta": submission_meta(modality), "results": results}
-
-
-@torch.no_grad()
-def predict_submission(model, dataset, batch_size: int = 1, layer: int = -1, topk=None) -> dict:
-    """Run ``model.predict`` over every item of ``dataset`` (a `NuScenesDataset`) and build the
-    submission; uses `msf3d_minimal.data.collate` to batch."""
-    from msf3d_minimal.data import collate
-
-    entries = []
-    for start in range(0, len(dataset), batch_size):
-        items = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
-        batch = collate(items)
-        for item, det in zip(items, model.predict(batch, layer=layer, topk=topk)):
-            entries.append(
-                {
-                    "sample_token": item["sample_token"],
-                    "boxes": det["boxes"],
-                    "scores": det["scores"],
-                    "labels": det["labels"],
-                    "lidar2ego": item["lidar2ego"],
-                    "ego2global": item["ego2global"],
-                }
-            )
-    return build_submission(entries, model.modality)
 
 
 def write_submission(path: str | Path, submission: dict) -> Path:
