@@ -109,3 +109,5 @@ def test_missing_features_raise():
     feats["bev_feats"] = None
     with pytest.raises(ValueError, match="bev_feats"):
         head(**feats)
+    with pytest.raises(ValueError, match="none were given"):
+        head()

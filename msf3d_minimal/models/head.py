@@ -148,8 +148,9 @@ class MSF3DHead(nn.Module):
             aux entries (``img_weights`` [L, B, Q, N, P, Lv], ``img_mask`` [L, B, Q, N],
             ``img_grid`` [L, B, Q, N, 2], ``bev_weights`` [L, B, Q, P, Lv]).
         """
-        ref_src = img_feats[0] if img_feats is not None else bev_feats[0]
-        b = ref_src.shape[0]
+        if img_feats is None and bev_feats is None:
+            raise ValueError("MSF3DHead: give img_feats and/or bev_feats (none were given)")
+        b = (img_feats if img_feats is not None else bev_feats)[0].shape[0]
         query_pos, x = self.query_embedding.weight.split(self.embed_dims, dim=1)  # (Q, C) each
         query_pos = query_pos.unsqueeze(0).expand(b, -1, -1)  # (B, Q, C)
         x = x.unsqueeze(0).expand(b, -1, -1)  # (B, Q, C)
