@@ -2,6 +2,8 @@
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from msf3d_minimal.models.attention import (
     MSF3DCrossAttention,
@@ -170,3 +172,45 @@ def test_missing_inputs_and_bad_modality_raise():
         MSF3DCrossAttention(8, modality="radar")
     with pytest.raises(ValueError, match="lidar2img"):
         project_to_cameras(torch.zeros(1, 2, 3), torch.zeros(1, 6, 3, 4), PAD_HW)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000))
+def test_projection_agrees_with_geometry_on_real_cameras(seed):
+    """On the nuScenes-like rig of data_samples, the block's projection equals
+    geometry.project_points (pixels / padded size), and its mask is "in front and inside"."""
+    from conftest import DATA_SAMPLES
+
+    from msf3d_minimal.geometry import project_points
+
+    if not (DATA_SAMPLES / "v1.0-synthetic").is_dir():
+        pytest.skip("no data_samples")
+    l2i = _real_lidar2img()
+    g = torch.Generator().manual_seed(seed)
+    pts = (torch.rand(1, 64, 3, generator=g) - 0.5) * torch.tensor([100.0, 100.0, 6.0])
+    pad_hw = (192, 288)
+    grid, mask = project_to_cameras(pts, l2i[None], pad_hw)  # (1, 6, 64, 2), (1, 6, 64)
+    uv, depth, in_front = project_points(pts[0].double(), l2i.double())  # (6, 64, 2), ...
+    expect = uv / torch.tensor([pad_hw[1], pad_hw[0]], dtype=uv.dtype) * 2 - 1
+    inside = ((expect > -1) & (expect < 1)).all(-1) & in_front
+    ok = in_front  # uv of points behind a camera is meaningless
+    torch.testing.assert_close(grid[0][ok].double(), expect[ok], atol=1e-4, rtol=1e-4)
+    # away from the border (float32 vs float64) the masks agree exactly
+    margin = (expect.abs() - 1).abs().amin(-1) > 1e-3
+    assert torch.equal(mask[0][margin], inside[margin])
+    assert inside.any() and not inside.all()  # both kinds occur
+
+
+_L2I = {}
+
+
+def _real_lidar2img():
+    if "l2i" not in _L2I:
+        from conftest import DATA_SAMPLES
+
+        from msf3d_minimal.config import preset
+        from msf3d_minimal.data import NuScenesDataset
+
+        ds = NuScenesDataset.from_config(preset("tiny"), DATA_SAMPLES, "v1.0-synthetic")
+        _L2I["l2i"] = ds[0]["lidar2img"]
+    return _L2I["l2i"]
