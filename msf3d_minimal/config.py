@@ -228,7 +228,8 @@ def _tiny() -> Config:
     # 3 G multiply-adds in its 3x3 FPN output conv alone (as much as the whole half-width
     # ResNet-18) and made the head's sampling backward the slowest part; so the image FPN
     # starts at stride 8 with an extra stride-2 conv, as the paper's voxel configs do
-    # (strides 8, 16, 32, 64): fwd + bwd 67 -> 48 GFLOP per sample.
+    # (strides 8, 16, 32, 64): fwd + bwd 67 -> 48 GFLOP per sample, 0.65 -> 0.48 s on 2 idle
+    # cores (budget 2 s), 0.7 GB peak memory (budget 4 GB).
     cfg.camera.neck = FPNConfig(
         in_channels=(32, 64, 128, 256),
         out_channels=128,
