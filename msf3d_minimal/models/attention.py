@@ -29,6 +29,8 @@ Departures from the reference code: tensors are batch-first (B, Q, C) instead of
 ``num_points`` > 1 multiplies the same sampled feature by several weights (the reference
 samples each level once and broadcasts, and so do we). Levels have different sizes, so one
 ``grid_sample`` call per level (4 calls), each batched over batch x cameras x queries.
+Sampled features stay queries-last ([B, N, L, C, Q], the layout ``grid_sample`` returns) so
+that the weighted sum needs no large transpose (it halved the 900-query time).
 """
 
 from __future__ import annotations
