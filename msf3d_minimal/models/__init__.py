@@ -1,11 +1,18 @@
 """models subpackage (see DESIGN.md): backbones, necks, LiDAR encoders, the MSF3DDETR head.
 
-Public here: `BoxCoder` (box code <-> box tensor, NMS-free decoding) and `build_detector(cfg)`.
-`build_detector` imports the detector lazily, so this package imports even when optional parts
-(e.g. a LiDAR encoder) are being worked on.
+Public here: `BoxCoder` (box code <-> box tensor, NMS-free decoding), `build_detector(cfg)`,
+and, imported lazily on first access, `MSF3DDETR` (detector), `MSF3DHead` (queries + decoder +
+branches) and `MSF3DCrossAttention` (the fusion block). Lazy imports keep this package
+importable on its own (e.g. for `BoxCoder` in the loss) without pulling in every backbone.
 """
 
 from msf3d_minimal.models.box_coder import BoxCoder
+
+_LAZY = {
+    "MSF3DDETR": "msf3d_minimal.models.detector",
+    "MSF3DHead": "msf3d_minimal.models.head",
+    "MSF3DCrossAttention": "msf3d_minimal.models.attention",
+}
 
 
 def build_detector(cfg):
@@ -16,4 +23,12 @@ def build_detector(cfg):
     return MSF3DDETR(cfg)
 
 
-__all__ = ["BoxCoder", "build_detector"]
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["BoxCoder", "MSF3DCrossAttention", "MSF3DDETR", "MSF3DHead", "build_detector"]
