@@ -64,8 +64,21 @@ class CameraConfig:
     # torchvision-layout ResNet state dict to start from ("" = from scratch); such weights need
     # style "pytorch" and RGB ImageNet mean/std (camera_branch.use_torchvision_weights sets them)
     pretrained: str = ""
+    # Image FPN of the tiny model, tuned by measurement (tests/benchmarks/bench_detector.py):
+    # a stride-4 level cost 3 G multiply-adds in its 3x3 output conv alone (as much as the
+    # whole half-width ResNet-18), so the neck starts at stride 8 with an extra stride-2 conv
+    # (strides 8, 16, 32, 64), as the paper's voxel configs do: fwd + bwd 67 -> 48 GFLOP per
+    # sample, 0.65 -> 0.48 s on 2 idle cores, 0.7 GB peak memory.
     neck: FPNConfig = field(
-        default_factory=lambda: FPNConfig(in_channels=(32, 64, 128, 256), out_channels=128)
+        default_factory=lambda: FPNConfig(
+            in_channels=(32, 64, 128, 256),
+            out_channels=128,
+            num_outs=4,
+            start_level=1,
+            extra="conv",
+            relu_before_extra=True,
+            norm=False,
+        )
     )
 
 
@@ -223,23 +236,8 @@ def _tuplify(v):
 
 
 def _tiny() -> Config:
-    cfg = Config(name="tiny")
-    # Tuned by measurement (tests/benchmarks/bench_detector.py): the stride-4 image level cost
-    # 3 G multiply-adds in its 3x3 FPN output conv alone (as much as the whole half-width
-    # ResNet-18) and made the head's sampling backward the slowest part; so the image FPN
-    # starts at stride 8 with an extra stride-2 conv, as the paper's voxel configs do
-    # (strides 8, 16, 32, 64): fwd + bwd 67 -> 48 GFLOP per sample, 0.65 -> 0.48 s on 2 idle
-    # cores (budget 2 s), 0.7 GB peak memory (budget 4 GB).
-    cfg.camera.neck = FPNConfig(
-        in_channels=(32, 64, 128, 256),
-        out_channels=128,
-        num_outs=4,
-        start_level=1,
-        extra="conv",
-        relu_before_extra=True,
-        norm=False,
-    )
-    return cfg
+    # The dataclass defaults are the tiny model (2-core CPU sizes, tuned by measurement).
+    return Config(name="tiny")
 
 
 def _paper_common(cfg: Config, depth: int) -> Config:
