@@ -55,9 +55,9 @@ def find_version(dataroot: Path) -> str:
 
 def load_model(checkpoint: Path, log=print):
     """(model, cfg, trained?) from ``checkpoint``, or the seeded untrained tiny fusion model."""
+    from msf3d_minimal.checkpoint import model_from_checkpoint
     from msf3d_minimal.config import preset
     from msf3d_minimal.models import build_detector
-    from msf3d_minimal.train import model_from_checkpoint
 
     if Path(checkpoint).is_file():
         model, cfg = model_from_checkpoint(checkpoint)

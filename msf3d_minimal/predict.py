@@ -1,8 +1,8 @@
 """Predict: a checkpoint -> a nuScenes submission JSON for every sample of a split.
 
 ``python -m msf3d_minimal predict --checkpoint CKPT --dataroot D --version V [--split S]
---out results.json [--all-layers]``. The checkpoint holds its config (`train.save_checkpoint`),
-so no model options are needed. Steps:
+--out results.json [--all-layers]``. The checkpoint holds its config
+(`msf3d_minimal.checkpoint.save_checkpoint`), so no model options are needed. Steps:
 
 1. rebuild the model from the checkpoint's config and load its weights (``weights_only``);
 2. read the split with `NuScenesDataset` (its GT plays no part in predicting);
@@ -153,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from msf3d_minimal.train import model_from_checkpoint
+    from msf3d_minimal.checkpoint import model_from_checkpoint
 
     args = build_parser().parse_args(argv)
     if args.threads:
