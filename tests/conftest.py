@@ -33,3 +33,16 @@ def devkit_python() -> Path | None:
     )
     py = venv / "bin" / "python"
     return py if (venv / ".msf3d-devkit-1.2.0").exists() and py.exists() else None
+
+
+@pytest.fixture
+def one_thread():
+    """One intra-op thread for the test (``pytestmark = pytest.mark.usefixtures("one_thread")``):
+    on a loaded 2-core machine two OpenMP threads make the many small ops of the tiny model ~5x
+    slower (measured), and results do not depend on it."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

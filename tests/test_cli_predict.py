@@ -3,38 +3,21 @@
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import pytest
 import torch
-from conftest import DATA_SAMPLES
+from train_helpers import DATAROOT, table_version
 
 from msf3d_minimal.__main__ import main
+from msf3d_minimal.checkpoint import save_checkpoint
 from msf3d_minimal.config import preset
 from msf3d_minimal.data import NuScenesDataset, collate
 from msf3d_minimal.eval.gt import gt_from_tables
 from msf3d_minimal.eval.io import load_gt, load_submission
 from msf3d_minimal.models import build_detector
 from msf3d_minimal.predict import decode_layers, predict_dataset
-from msf3d_minimal.train import save_checkpoint
 
-DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
-
-
-def _version(root=DATAROOT) -> str:
-    names = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
-    assert names, f"no v1.0-* table folder in {root}"
-    return names[0]
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: faster for the tiny model's small ops on a loaded 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cfg():
@@ -54,7 +37,7 @@ def test_predict_cli_writes_a_valid_submission(tmp_path, capsys):
             "--dataroot",
             DATAROOT,
             "--version",
-            _version(),
+            table_version(),
             "--split",
             "val",
             "--out",
@@ -64,7 +47,7 @@ def test_predict_cli_writes_a_valid_submission(tmp_path, capsys):
     )
     assert rc == 0
     sub = json.loads(out.read_text())
-    gt = load_gt(gt_from_tables(DATAROOT, _version(), "val"))
+    gt = load_gt(gt_from_tables(DATAROOT, table_version(), "val"))
     boxes, meta = load_submission(sub, gt)  # the metric's own validation: same sample set
     assert meta["use_camera"] and meta["use_lidar"]
     per_sample = [len(v) for v in sub["results"].values()]
@@ -79,7 +62,7 @@ def test_all_layers_from_one_pass_equal_model_predict():
     torch.manual_seed(0)
     cfg = _cfg()
     model = build_detector(cfg).eval()
-    ds = NuScenesDataset.from_config(cfg, DATAROOT, _version(), split="val")
+    ds = NuScenesDataset.from_config(cfg, DATAROOT, table_version(), split="val")
     batch = collate([ds[0]])
     with torch.no_grad():
         per_layer = decode_layers(model, model(batch), batch, range(3))
@@ -112,7 +95,7 @@ def test_predicting_leaves_the_global_rng_alone():
     """Training evaluates between epochs; that must not shift dropout's random numbers."""
     cfg = preset("tiny", head__num_queries=10, head__num_layers=1, data__image_scale=0.18)
     model = build_detector(cfg)
-    ds = NuScenesDataset.from_config(cfg, DATAROOT, _version(), split="val")
+    ds = NuScenesDataset.from_config(cfg, DATAROOT, table_version(), split="val")
     state = torch.get_rng_state()
     predict_dataset(model, torch.utils.data.Subset(ds, [0]), log=lambda *a: None)
     assert torch.equal(state, torch.get_rng_state())

@@ -3,28 +3,19 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
 import torch
 from conftest import DATA_SAMPLES
+from train_helpers import DATAROOT
 
+from msf3d_minimal.checkpoint import save_checkpoint
 from msf3d_minimal.config import preset
 from msf3d_minimal.demo import UNTRAINED_BANNER, run_demo
 from msf3d_minimal.models import build_detector
-from msf3d_minimal.train import save_checkpoint
 
-DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: faster for the tiny model's small ops on a loaded 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_demo_without_checkpoint_says_so_and_runs_the_real_pipeline(tmp_path, capsys):

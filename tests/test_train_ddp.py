@@ -7,21 +7,11 @@ import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
-from conftest import DATA_SAMPLES, ROOT
+from conftest import ROOT
+from train_helpers import DATAROOT, table_version
 
-from msf3d_minimal.train import (
-    load_checkpoint,
-)
-
-DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
-
-
-def _version(root=DATAROOT) -> str:
-    names = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
-    assert names, f"no v1.0-* table folder in {root}"
-    return names[0]
+from msf3d_minimal.checkpoint import load_checkpoint
 
 
 def _free_port() -> int:
@@ -46,7 +36,7 @@ def test_ddp_two_gloo_processes(tmp_path):
         "--dataroot",
         DATAROOT,
         "--version",
-        _version(),
+        table_version(),
         "--out",
         str(out),
         "--device",

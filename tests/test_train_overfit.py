@@ -2,12 +2,8 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import pytest
-import torch
-from conftest import DATA_SAMPLES
+from train_helpers import DATAROOT, table_version
 
 from msf3d_minimal.config import preset
 from msf3d_minimal.data import NuScenesDataset, collate
@@ -21,23 +17,7 @@ from msf3d_minimal.train import (
 )
 from msf3d_minimal.utils import seed_everything
 
-DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
-
-
-def _version(root=DATAROOT) -> str:
-    names = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
-    assert names, f"no v1.0-* table folder in {root}"
-    return names[0]
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a loaded 2-core machine two OpenMP threads make the many small
-    ops of the tiny model ~5x slower (measured), and results do not depend on it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_one_sample_overfit():
@@ -45,7 +25,7 @@ def test_one_sample_overfit():
     cfg = preset(
         "tiny", head__num_queries=50, head__dropout=0.0, train__lr=1e-3, train__warmup_iters=0
     )
-    batch = collate([NuScenesDataset.from_config(cfg, DATAROOT, _version(), split="train")[0]])
+    batch = collate([NuScenesDataset.from_config(cfg, DATAROOT, table_version(), split="train")[0]])
     assert len(batch["gt_labels"][0]) > 0
     model = build_detector(cfg)
     criterion = SetCriterion.from_config(cfg.loss)

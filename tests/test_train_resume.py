@@ -2,56 +2,15 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import pytest
 import torch
-from conftest import DATA_SAMPLES
+from train_helpers import small_config, train_on_samples
 
-from msf3d_minimal.config import preset
+from msf3d_minimal.checkpoint import init_from_checkpoints, load_checkpoint, save_checkpoint
 from msf3d_minimal.models import build_detector
-from msf3d_minimal.train import (
-    init_from_checkpoints,
-    load_checkpoint,
-    save_checkpoint,
-    setup_process,
-    train,
-)
+from msf3d_minimal.train import setup_process
 
-DATAROOT = os.environ.get("MSF3D_TEST_DATAROOT", str(DATA_SAMPLES))
-
-
-def _version(root=DATAROOT) -> str:
-    names = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
-    assert names, f"no v1.0-* table folder in {root}"
-    return names[0]
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a loaded 2-core machine two OpenMP threads make the many small
-    ops of the tiny model ~5x slower (measured), and results do not depend on it."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _small(**kw):
-    """Tiny preset cut down further so that a step takes well under a second on 2 cores."""
-    cfg = preset(
-        "tiny",
-        head__num_queries=30,
-        head__num_layers=2,
-        data__image_scale=0.18,
-        train__warmup_iters=2,
-        train__epochs=2,
-        train__batch_size=1,
-    )
-    for k, v in kw.items():
-        cfg.set(k.replace("__", "."), v)
-    return cfg
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _weights_equal(a: dict, b: dict) -> bool:
@@ -59,15 +18,14 @@ def _weights_equal(a: dict, b: dict) -> bool:
 
 
 def test_resume_is_bit_identical(tmp_path):
-    cfg = _small(data__num_sweeps=0)
-    v = _version()
+    cfg = small_config(data__num_sweeps=0)
     full = tmp_path / "full"
-    train(cfg, DATAROOT, v, full, device="cpu", max_samples=2, log_every=1)
+    train_on_samples(cfg, full, max_samples=2, log_every=1)
     part = tmp_path / "part"
-    train(cfg, DATAROOT, v, part, device="cpu", max_samples=2, max_steps=3)  # "interrupted"
+    train_on_samples(cfg, part, max_samples=2, max_steps=3)  # "interrupted"
     assert load_checkpoint(part / "latest.pt")["progress"]["step_in_epoch"] == 1  # mid-epoch
     assert not (part / "final.pt").exists()
-    train(cfg, DATAROOT, v, part, device="cpu", max_samples=2, resume=part / "latest.pt")
+    train_on_samples(cfg, part, max_samples=2, resume=part / "latest.pt")
     a = load_checkpoint(full / "final.pt")["model"]
     b = load_checkpoint(part / "final.pt")["model"]
     assert _weights_equal(a, b)
@@ -85,31 +43,28 @@ def test_resume_is_bit_identical(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        train(
+        train_on_samples(
             cfg,
-            DATAROOT,
-            v,
             crash,
-            device="cpu",
             max_samples=2,
             ckpt_every=1,
             log_every=1,
             log=crash_at_step_3,
         )
     assert load_checkpoint(crash / "latest.pt")["progress"]["global_step"] == 2
-    train(cfg, DATAROOT, v, crash, device="cpu", max_samples=2, resume=crash / "latest.pt")
+    train_on_samples(cfg, crash, max_samples=2, resume=crash / "latest.pt")
     assert _weights_equal(a, load_checkpoint(crash / "final.pt")["model"])
     with pytest.raises(ValueError, match="weights only"):  # final.pt is slim: not resumable
-        train(cfg, DATAROOT, v, tmp_path / "x", device="cpu", resume=full / "final.pt")
+        train_on_samples(cfg, tmp_path / "x", resume=full / "final.pt")
 
 
 def test_init_from_single_sensor_checkpoints(tmp_path):
     torch.manual_seed(1)
-    cam = build_detector(_small(modality="camera"))
-    lid = build_detector(_small(modality="lidar"))
-    save_checkpoint(tmp_path / "cam.pt", cam, _small(modality="camera"))
-    save_checkpoint(tmp_path / "lid.pt", lid, _small(modality="lidar"))
-    fusion = build_detector(_small())
+    cam = build_detector(small_config(modality="camera"))
+    lid = build_detector(small_config(modality="lidar"))
+    save_checkpoint(tmp_path / "cam.pt", cam, small_config(modality="camera"))
+    save_checkpoint(tmp_path / "lid.pt", lid, small_config(modality="lidar"))
+    fusion = build_detector(small_config())
     lines = []
     report = init_from_checkpoints(fusion, [tmp_path / "cam.pt", tmp_path / "lid.pt"], lines.append)
     sd = fusion.state_dict()

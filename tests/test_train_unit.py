@@ -9,6 +9,13 @@ import numpy as np
 import pytest
 import torch
 
+from msf3d_minimal.checkpoint import (
+    init_from_checkpoints,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 from msf3d_minimal.config import preset
 from msf3d_minimal.train import (
     ResumableSampler,
@@ -16,12 +23,7 @@ from msf3d_minimal.train import (
     apply_overrides,
     build_optimizer,
     build_scheduler,
-    init_from_checkpoints,
-    load_checkpoint,
     param_groups,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
 )
 
 
