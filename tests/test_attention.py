@@ -214,3 +214,48 @@ def _real_lidar2img():
         ds = NuScenesDataset.from_config(preset("tiny"), DATA_SAMPLES, "v1.0-synthetic")
         _L2I["l2i"] = ds[0]["lidar2img"]
     return _L2I["l2i"]
+
+
+class _PassThrough(torch.nn.Module):
+    """Stands in for SECOND / FPN: hands the encoder's BEV canvas on unchanged."""
+
+    def forward(self, x):
+        return [x] if isinstance(x, torch.Tensor) else list(x)
+
+
+@pytest.mark.parametrize("encoder", ["pillar", "voxel"])
+def test_bev_planted_in_metres_reads_back_at_the_same_metres(encoder):
+    """End to end BEV orientation: points planted at a known (x, y) in metres go through the
+    real LidarBranch layout (voxelize -> pillar net + scatter, or mean VFE + sparse encoder),
+    and the cross-attention's BEV sampling at that reference point reads them back, while the
+    transposed (y, x) and the mirrored (-x, y), (x, -y) locations read nothing. A transposed or
+    flipped BEV would be silent everywhere else (shapes agree, the loss still falls)."""
+    from msf3d_minimal.config import preset
+    from msf3d_minimal.models.lidar_branch import LidarBranch
+
+    seed_everything(0)
+    vs = (0.8, 0.8, 8.0) if encoder == "pillar" else (0.8, 0.8, 0.2)
+    branch = LidarBranch(preset("tiny", lidar__encoder=encoder, lidar__voxel_size=vs)).eval()
+    branch.backbone, branch.neck = _PassThrough(), _PassThrough()
+    x, y = 30.0, -20.0  # metres, LIDAR_TOP
+    g = torch.Generator().manual_seed(0)
+    pts = torch.zeros(200, 5)
+    pts[:, :2] = torch.tensor([x, y]) + (torch.rand(200, 2, generator=g) - 0.5) * 2.0
+    pts[:, 2] = torch.rand(200, generator=g) * 2 - 1  # z in [-1, 1] m
+    pts[:, 3] = 1.0
+    with torch.no_grad():
+        bev = branch([pts])  # [(1, C, h, w)]: the canvas the head would sample
+        assert bev[0].abs().sum() > 0
+        lo, hi = torch.tensor([-51.2, -51.2]), torch.tensor([51.2, 51.2])
+        where = torch.tensor([[x, y], [y, x], [-x, y], [x, -y]])  # planted, transposed, mirrors
+        ref = torch.cat([(where - lo) / (hi - lo), torch.full((4, 1), 0.5)], -1)[None]
+        s = sample_bev_features(bev, ref)[0, 0].abs().sum(0)  # (4,) feature mass per location
+        assert s[0] > 0, "nothing read back at the planted location"
+        assert torch.all(s[1:] == 0), f"read back at transposed/mirrored locations: {s}"
+        # the block itself (lidar modality) differs from an empty BEV only at the planted point
+        block = MSF3DCrossAttention(bev[0].shape[1], num_levels=1, modality="lidar").eval()
+        q = torch.zeros(1, 4, bev[0].shape[1])
+        out, _ = block(q, q, ref, bev_feats=bev)
+        empty, _ = block(q, q, ref, bev_feats=[torch.zeros_like(bev[0])])
+        changed = (out - empty).abs().sum(-1)[0]  # (4,)
+        assert changed[0] > 0 and torch.all(changed[1:] == 0)
