@@ -23,8 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
+from msf3d_minimal.predict import add_runtime_options, apply_runtime_options
 from msf3d_minimal.utils import atomic_write_text, seed_everything
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -223,14 +222,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="val", help="split to evaluate (default val)")
     p.add_argument("--checkpoint", default=str(CHECKPOINT), help="model checkpoint")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    add_runtime_options(p)  # --threads (the demo runs on the CPU)
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    apply_runtime_options(args)
     run_demo(
         args.out,
         args.dataroot,

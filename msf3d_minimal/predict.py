@@ -147,19 +147,34 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also write results_layer{l}.json for every decoder layer (one pass)",
     )
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    add_runtime_options(p, devices=("cpu", "cuda"), default_device="cpu")
     return p
+
+
+def add_runtime_options(p: argparse.ArgumentParser, devices=(), default_device=None) -> None:
+    """The options every command that runs a model shares (predict, demo, train): ``--device``
+    (one of ``devices``; left out when there are none) and ``--threads``. Apply them with
+    `apply_runtime_options`."""
+    if devices:
+        p.add_argument("--device", default=default_device, choices=list(devices))
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+
+
+def apply_runtime_options(args: argparse.Namespace) -> None:
+    """Set ``--threads``; refuse ``--device cuda`` on a machine without CUDA (SystemExit)."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if getattr(args, "device", None) == "cuda" and not torch.cuda.is_available():
+        raise SystemExit(
+            "error: --device cuda was asked for but torch.cuda.is_available() is False"
+        )
 
 
 def main(argv=None) -> int:
     from msf3d_minimal.checkpoint import model_from_checkpoint
 
     args = build_parser().parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda was asked for but torch.cuda.is_available() is False")
+    apply_runtime_options(args)
     model, cfg = model_from_checkpoint(args.checkpoint, map_location=args.device)
     layers = range(cfg.head.num_layers) if args.all_layers else (-1,)
     subs = predict_split(model, cfg, args.dataroot, args.version, args.split, layers)

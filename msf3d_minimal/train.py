@@ -532,6 +532,8 @@ def apply_overrides(cfg: Config, assignments) -> Config:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from msf3d_minimal.predict import add_runtime_options  # shared by the model-running commands
+
     p = argparse.ArgumentParser(
         prog="msf3d train",
         description="Train an MSF3DDETR model (single process, or several under torchrun).",
@@ -559,28 +561,24 @@ def build_parser() -> argparse.ArgumentParser:
         help="copy matching tensors from these checkpoints (e.g. camera + lidar)",
     )
     p.add_argument("--teacher", default=None, help="teacher checkpoint for distillation")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--max-steps", type=int, default=None, help="stop after N steps in total")
     p.add_argument("--max-samples", type=int, default=None, help="use the first N samples only")
     p.add_argument("--ckpt-every", type=int, default=0, help="also checkpoint every N steps")
     p.add_argument("--log-every", type=int, default=10, help="print every N steps")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads per process")
+    add_runtime_options(p, devices=("auto", "cpu", "cuda"), default_device="auto")
     return p
 
 
 def main(argv=None) -> int:
+    from msf3d_minimal.predict import apply_runtime_options
+
     args = build_parser().parse_args(argv)
     if args.resume and (args.overrides or args.preset != "tiny" or args.init_from):
         raise SystemExit(
             "--resume takes the config from the checkpoint: drop --preset/--set/--init-from"
         )
     cfg = apply_overrides(preset(args.preset), args.overrides)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit(
-            "error: --device cuda was asked for but torch.cuda.is_available() is False"
-        )
+    apply_runtime_options(args)  # --threads per process
     try:
         train(
             cfg,
