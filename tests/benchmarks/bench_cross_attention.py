@@ -12,12 +12,16 @@ levels at strides 8-64 of a 288 x 192 padded image, BEV levels 64^2 .. 8^2).
 from __future__ import annotations
 
 import argparse
-import time
+import sys
+from pathlib import Path
 
 import torch
 
 from msf3d_minimal.models.attention import MSF3DCrossAttention
 from msf3d_minimal.utils import seed_everything
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import run_times  # noqa: E402
 
 
 def _inputs(c: int, q: int, g: torch.Generator):
@@ -29,16 +33,6 @@ def _inputs(c: int, q: int, g: torch.Generator):
     x, pos, ref = torch.randn(1, q, c, generator=g), torch.randn(1, q, c, generator=g), None
     ref = torch.rand(1, q, 3, generator=g)
     return x, pos, ref, feats
-
-
-def _time(fn, reps: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
 
 
 def main() -> None:
@@ -56,14 +50,14 @@ def main() -> None:
     for q in (100, 300, 900):
         x, pos, ref, feats = _inputs(args.dims, q, g)
         with torch.no_grad():
-            fwd = _time(lambda: block(x, pos, ref, **feats), reps)  # noqa: B023
+            fwd = min(run_times(lambda: block(x, pos, ref, **feats), reps))  # noqa: B023
 
         def fwd_bwd():
             block.zero_grad(set_to_none=True)
             out, _ = block(x.requires_grad_(), pos, ref, **feats)  # noqa: B023
             out.sum().backward()
 
-        rows.append((q, fwd, _time(fwd_bwd, reps)))
+        rows.append((q, fwd, min(run_times(fwd_bwd, reps))))
     print(f"MSF3DCrossAttention fusion, C = {args.dims}, {args.threads} thread(s), "
           f"min of {reps} runs")  # fmt: skip
     print()

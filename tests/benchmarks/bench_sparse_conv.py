@@ -16,9 +16,7 @@ machine are noisy; ratios are measured in the same run.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -28,17 +26,8 @@ from msf3d_minimal.ops import voxelize
 from msf3d_minimal.ops.sparse import SparseTensor, SubMConv3d, build_rulebook
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _timing import median_ms  # noqa: E402
 from bench_voxelize import PC_RANGE, ten_sweep_cloud  # noqa: E402
-
-
-def median_ms(fn, reps: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
 
 
 def sites(voxel_size, max_voxels):

@@ -12,12 +12,15 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
-import time
+import sys
+from pathlib import Path
 
 import torch
 
 from msf3d_minimal.ops import voxelize
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import median_ms  # noqa: E402
 
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 SETTINGS = {  # name: voxel size, max points, max voxels (test-time cap)
@@ -45,16 +48,6 @@ def ten_sweep_cloud(n: int = 300_000, sweeps: int = 10, seed: int = 0) -> torch.
             torch.cat([xyz, torch.rand(per, 1, generator=g), torch.full((per, 1), 0.05 * s)], 1)
         )
     return torch.cat(parts)
-
-
-def median_ms(fn, reps: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
 
 
 def main() -> None:
