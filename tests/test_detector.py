@@ -121,3 +121,38 @@ def test_bad_image_shape_raises():
     batch["images"] = batch["images"][:, :5]
     with pytest.raises(ValueError, match=r"images"):
         m(batch)
+
+
+def _rig(h, w, f=40.0):
+    """lidar2img [6, 4, 4] of six pinhole cameras at the origin (image h x w, yaws as nuScenes)."""
+    mats = []
+    for yaw in torch.tensor([0.0, -60, 60, 180, 120, -120]).deg2rad():
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        cam_from_lidar = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]])
+        k = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+        m = torch.eye(4)
+        m[:3, :3] = k @ cam_from_lidar
+        mats.append(m)
+    return torch.stack(mats)
+
+
+def test_projection_uses_the_padded_size_the_camera_branch_reports():
+    """Wiring check of detector -> head -> cross-attention: for non-square images whose padded
+    size differs from the raw one (54 x 90 -> 64 x 96), the grid of every valid (query,
+    camera) pair equals the reference point's pixel / (W_pad, H_pad) mapped to [-1, 1] (a raw
+    size or a swapped (H, W) would move it)."""
+    from msf3d_minimal.geometry import project_points
+
+    m = _model("camera").eval()
+    batch = _batch(1)
+    batch["lidar2img"] = _rig(54, 90)[None]
+    out = m(batch, return_aux=True)
+    lo, hi = torch.tensor([-51.2, -51.2, -5.0]), torch.tensor([51.2, 51.2, 3.0])
+    for layer in range(2):
+        pts = out["reference_points"][layer, 0] * (hi - lo) + lo  # (Q, 3) metres
+        uv, _, in_front = project_points(pts, batch["lidar2img"][0])  # (6, Q, 2), (6, Q)
+        expect = (uv / torch.tensor([96.0, 64.0]) * 2 - 1).transpose(0, 1)  # (Q, 6, 2)
+        valid = out["img_mask"][layer, 0]  # (Q, 6)
+        assert valid.any()
+        assert torch.equal(valid & ~in_front.T, torch.zeros_like(valid))
+        torch.testing.assert_close(out["img_grid"][layer, 0][valid], expect[valid])
