@@ -12,9 +12,11 @@ hard voxelization):
 
 How it is vectorised: one stable sort of the points by their linear cell key groups the points
 of each voxel together in input order (step 3 is the rank inside a group); the first point of
-each group (its smallest index, thanks to the stable sort) gives the voxel order of step 2 by a
-prefix sum over the input rows. spconv does the same with a hash table and a serial
-loop in C++; the sort gives the same numbering.
+each group (its smallest index, thanks to the stable sort) gives the voxel order of step 2 by
+reading an input-length table of "group id at its first row" back in row order. The kept
+points are then gathered voxel by voxel (``repeat_interleave`` over the kept counts), so the
+per-point work after the sort touches only the K <= P points that survive the caps. spconv does
+the same with a hash table and a serial loop in C++; the sort gives the same numbering.
 """
 
 from __future__ import annotations
@@ -83,52 +85,55 @@ def voxelize(
         num_points: int32 [V] number of points kept in each voxel (1..max_points).
     """
     _check(points, voxel_size, point_cloud_range, max_points, max_voxels)
-    device, C = points.device, points.shape[1]
+    device, P, C = points.device, points.shape[0], points.shape[1]
     vs = torch.tensor(voxel_size, dtype=torch.float32, device=device)
     lo = torch.tensor(point_cloud_range[:3], dtype=torch.float32, device=device)
     nx, ny, nz = grid_size(voxel_size, point_cloud_range)
-    gridf = torch.tensor([nx, ny, nz], dtype=torch.float32, device=device)
     # int32 keys sort about twice as fast as int64; fall back for grids past 2**31 cells
     key_dtype = torch.int32 if nx * ny * nz < 2**31 - 1 else torch.int64
-    outside_key = torch.iinfo(key_dtype).max  # sorts after every cell
+    outside_key = nx * ny * nz  # one past the last cell: outside points sort last
 
-    # 1. cell per point in float32 (the reference rule); outside points get the largest key
-    cell = torch.floor((points[:, :3].float() - lo) / vs)  # (P, 3) x, y, z, float
-    inside = ((cell >= 0) & (cell < gridf)).all(1)  # (P,)
+    # 1. cell per point in float32 (the reference rule), then one linear key per point
+    cell = (points[:, :3].float() - lo).div_(vs).floor_()  # (P, 3) x, y, z, float
+    x, y, z = cell.unbind(1)  # (P,) each; one comparison per bound, no (P, 3) mask to reduce
+    outside = (x < 0) | (x >= nx) | (y < 0) | (y >= ny) | (z < 0) | (z >= nz)  # (P,)
     cell = cell.to(key_dtype)  # (P, 3); rows of outside points are garbage, never read
     key = (cell[:, 2] * ny + cell[:, 1]) * nx + cell[:, 0]  # (P,) z-major linear key
-    key = torch.where(inside, key, outside_key)
+    key.masked_fill_(outside, outside_key)
 
-    # 2. group points by cell; the stable sort keeps input order inside a group
+    # 2. group points by cell; the stable sort keeps input order inside a group, so a group's
+    #    first sorted point is also its first point in the input
     key_sorted, order = torch.sort(key, stable=True)  # (P,)
-    n_in = int(inside.sum())
+    n_in = int(torch.searchsorted(key_sorted, outside_key))  # points inside the grid
     key_sorted, order = key_sorted[:n_in], order[:n_in]  # (P_in,) drop the outside points
     new_group = torch.ones(n_in, dtype=torch.bool, device=device)
-    new_group[1:] = key_sorted[1:] != key_sorted[:-1]
+    torch.ne(key_sorted[1:], key_sorted[:-1], out=new_group[1:])
     group_start = new_group.nonzero()[:, 0]  # (G,) sorted position of each group's first point
-    group_of = torch.cumsum(new_group, 0) - 1  # (P_in,) group id of each sorted point
-    rank_in_group = torch.arange(n_in, device=device) - group_start[group_of]  # (P_in,)
-
-    # 3. voxels numbered by their first point: a group's voxel number is the count of groups
-    #    whose first point comes before its own (a prefix sum over input rows, no second sort)
-    first_point = order[group_start]  # (G,) smallest input index of each group (stable sort)
-    is_first = torch.zeros(len(points), dtype=torch.int32, device=device)
-    is_first[first_point] = 1
-    voxel_of_group = (torch.cumsum(is_first, 0, dtype=torch.int64) - 1)[first_point]  # (G,)
-    voxel_order = torch.empty_like(voxel_of_group)  # (G,) group of each voxel
-    voxel_order[voxel_of_group] = torch.arange(len(first_point), device=device)
-    num_voxels = min(len(first_point), max_voxels)
-
-    # 4. apply both caps and copy the kept points into their slots
-    voxel_id = voxel_of_group[group_of]  # (P_in,) voxel of each sorted point
-    keep = ((voxel_id < num_voxels) & (rank_in_group < max_points)).nonzero()[:, 0]
-    slot = voxel_id[keep] * max_points + rank_in_group[keep]  # flat slot in (V * max_points)
-    voxels = points.new_zeros(num_voxels * max_points, C)
-    voxels.index_copy_(0, slot, points.index_select(0, order[keep]))
-    voxels = voxels.view(num_voxels, max_points, C)
-
-    first_of_voxel = first_point[voxel_order[:num_voxels]]  # (V,) input row of each voxel
-    coords = cell.index_select(0, first_of_voxel).flip(1).int()  # (V, 3) z, y, x
     group_size = torch.diff(group_start, append=group_start.new_tensor([n_in]))  # (G,)
-    num_points = group_size[voxel_order[:num_voxels]].clamp(max=max_points).int()  # (V,)
-    return voxels, coords, num_points
+    first_row = order[group_start]  # (G,) input row of each group's first point
+
+    # 3. voxels numbered by their first point: write each group id at its first row of an
+    #    input-length table, then read the table back in row order (no second sort)
+    #    (int32 ids: half the memory traffic of int64)
+    group_ids = torch.arange(len(first_row), dtype=torch.int32, device=device)  # (G,)
+    group_at_row = torch.full((P,), -1, dtype=torch.int32, device=device)  # (P,) -1: no group
+    group_at_row.index_copy_(0, first_row, group_ids)
+    voxel_group = group_at_row.masked_select(group_at_row >= 0)[:max_voxels]  # (V,) in row order
+    start = group_start[voxel_group]  # (V,) sorted position of each voxel's first point
+    num_points = group_size[voxel_group].clamp_(max=max_points)  # (V,) points kept per voxel
+    coords = cell.index_select(0, order[start]).flip(1).int()  # (V, 3) z, y, x
+
+    # 4. copy the kept points into their slots: the k-th kept point overall is point r of
+    #    voxel v, taken from sorted position start[v] + r and put in flat slot v * M + r
+    num_voxels, kept = len(voxel_group), int(num_points.sum())
+    first_kept = torch.cumsum(num_points, 0) - num_points  # (V,) index k of each voxel's point 0
+    rank = torch.arange(kept, device=device)  # (K,) turned into r by subtracting first_kept
+    src = order[torch.repeat_interleave(start - first_kept, num_points, output_size=kept) + rank]
+    slot = torch.repeat_interleave(
+        torch.arange(num_voxels, device=device) * max_points - first_kept,
+        num_points,
+        output_size=kept,
+    ).add_(rank)  # (K,) flat slot in (V * max_points)
+    voxels = points.new_zeros(num_voxels * max_points, C)
+    voxels.index_copy_(0, slot, points.index_select(0, src))
+    return voxels.view(num_voxels, max_points, C), coords, num_points.int()
