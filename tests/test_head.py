@@ -111,3 +111,63 @@ def test_missing_features_raise():
         head(**feats)
     with pytest.raises(ValueError, match="none were given"):
         head()
+
+
+def test_decoder_layer_is_post_norm_with_value_without_position():
+    """One decoder layer equals the hand composition of the reference's post-norm order:
+    h1 = LN1(x + SA(q=k=x+pos, v=x)), h2 = LN2(CrossAttn(h1) incl. its residual),
+    out = LN3(h2 + FFN(h2)) (eval mode: no dropout)."""
+    seed_everything(0)
+    head = MSF3DHead(_cfg(), "lidar").eval()
+    layer = head.layers[0]
+    x, pos = torch.randn(B, Q, C), torch.randn(B, Q, C)
+    ref = torch.rand(B, Q, 3)
+    bev = _feats()["bev_feats"]
+    out, _ = layer(x, pos, ref, bev_feats=bev)
+    sa = layer.self_attn(x + pos, x + pos, x)[0]
+    h1 = layer.norm1(x + sa)
+    h2 = layer.norm2(layer.cross_attn(h1, pos, ref, bev_feats=bev)[0])
+    torch.testing.assert_close(out, layer.norm3(h2 + layer.ffn(h2)))
+    # the value really is x: feeding x + pos as the value changes the result
+    wrong = layer.norm1(x + layer.self_attn(x + pos, x + pos, x + pos)[0])
+    assert not torch.allclose(wrong, h1)
+
+
+def test_structure_and_xavier_initialisation_of_the_decoder():
+    """Position encoder [Linear(3, C), LN, ReLU, Linear(C, C), LN, ReLU]; FFN C -> ffn -> C;
+    decoder matrices Xavier-uniform (variance 2 / (fan_in + fan_out), twice PyTorch's default
+    1 / (3 fan_in) here), reference-point Linear bias 0, attention-weight Linears zero."""
+    seed_everything(0)
+    cfg = HeadConfig(embed_dims=64, num_queries=Q, num_layers=2, num_heads=2, ffn_dims=128)
+    head = MSF3DHead(cfg, "fusion")
+    block = head.layers[0].cross_attn
+    kinds = [type(m).__name__ for m in block.position_encoder]
+    assert kinds == ["Linear", "LayerNorm", "ReLU", "Linear", "LayerNorm", "ReLU"]
+    assert block.position_encoder[0].in_features == 3
+    assert (block.output_proj.in_features, block.output_proj.out_features) == (128, 64)
+    ffn = head.layers[0].ffn
+    assert (ffn[0].in_features, ffn[0].out_features, ffn[3].out_features) == (64, 128, 64)
+    for w in (ffn[0].weight, block.position_encoder[3].weight, block.output_proj.weight):
+        fan_out, fan_in = w.shape
+        assert w.var().item() == pytest.approx(2 / (fan_in + fan_out), rel=0.15)
+    assert torch.all(head.reference_points.bias == 0)
+    for name in ("img_attention_weights", "bev_attention_weights"):
+        lin = getattr(block, name)
+        assert torch.all(lin.weight == 0) and torch.all(lin.bias == 0)
+
+
+def test_each_layer_refines_its_own_input_reference():
+    """r_{l+1} = sigmoid(t_l + inverse_sigmoid(r_l)) with t_l the output of layer l's own center
+    branch (captured with hooks), for every layer (not e.g. always from r_0)."""
+    seed_everything(0)
+    head = MSF3DHead(_cfg(), "lidar").eval()
+    offsets = []
+    hooks = [br.register_forward_hook(lambda m, i, o: offsets.append(o)) for br in head.center_branches]  # fmt: skip
+    out = head(bev_feats=_feats()["bev_feats"], return_aux=True)
+    for h in hooks:
+        h.remove()
+    ref = out["reference_points"]  # (L + 1, B, Q, 3)
+    assert len(offsets) == L
+    for lid, t in enumerate(offsets):
+        assert t.abs().max() > 1e-3  # a real offset, so the check below can fail
+        torch.testing.assert_close(ref[lid + 1], (t + inverse_sigmoid(ref[lid])).sigmoid())
