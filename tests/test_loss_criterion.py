@@ -239,3 +239,57 @@ def test_same_losses_and_matches_on_cuda():
     for k in cpu:
         assert gpu[k].device.type == "cuda"
         assert gpu[k].item() == pytest.approx(cpu[k].item(), rel=1e-4)
+
+
+def test_equals_a_literal_transcription_of_the_reference_loss():
+    """Every layer's loss against an independent, literal transcription of the reference
+    (FocalLossCost + BBox3DL1Cost -> linear_sum_assignment; mmdet's py_sigmoid_focal_loss
+    weight 2; L1 with code weights, weight 0.25), with the normaliser = matched queries of the
+    WHOLE batch: here 4 + 0 + 12 (a sample with more GT than queries matches only Q)."""
+    import torch.nn.functional as F
+    from scipy.optimize import linear_sum_assignment
+
+    g = torch.Generator().manual_seed(3)
+    num_layers, q, k = 3, 12, 10
+    cls = torch.randn(num_layers, 3, q, k, generator=g)
+    code = torch.randn(num_layers, 3, q, 10, generator=g) * 3
+    targets = []
+    for m in (4, 0, 15):
+        xyz, size = torch.randn(m, 3, generator=g) * 10, torch.rand(m, 3, generator=g) + 0.5
+        rest = torch.randn(m, 3, generator=g)  # yaw, vx, vy
+        boxes = torch.cat([xyz, size, rest], -1)
+        targets.append({"gt_boxes": boxes, "gt_labels": torch.randint(0, k, (m,), generator=g)})
+    out = SetCriterion()({"cls_logits": cls, "box_code": code}, targets)
+
+    cw = torch.tensor([1.0] * 8 + [0.2, 0.2])
+    num_pos = 4 + 0 + 12
+    total = 0.0
+    for layer in range(num_layers):
+        loss_cls = loss_bbox = 0.0
+        for b, t in enumerate(targets):
+            bx = t["gt_boxes"]
+            gt = torch.stack([bx[:, 0], bx[:, 1], bx[:, 3].log(), bx[:, 4].log(), bx[:, 2],
+                              bx[:, 5].log(), bx[:, 6].sin(), bx[:, 6].cos(), bx[:, 7], bx[:, 8]],
+                             -1)  # fmt: skip
+            p = cls[layer, b].sigmoid()
+            onehot = torch.zeros(q, k)
+            if len(gt):
+                neg = -(1 - p + 1e-12).log() * 0.75 * p.pow(2)
+                pos = -(p + 1e-12).log() * 0.25 * (1 - p).pow(2)
+                lab = t["gt_labels"]
+                cost = (pos[:, lab] - neg[:, lab]) * 2.0
+                cost = cost + torch.cdist(code[layer, b, :, :8], gt[:, :8], p=1) * 0.25
+                rows, cols = linear_sum_assignment(cost.numpy())
+                onehot[rows, lab[cols]] = 1.0
+                loss_bbox += ((code[layer, b, rows] - gt[cols]).abs() * cw).sum().item()
+            pt = (1 - p) * onehot + p * (1 - onehot)
+            weight = (0.25 * onehot + 0.75 * (1 - onehot)) * pt.pow(2)
+            bce = F.binary_cross_entropy_with_logits(cls[layer, b], onehot, reduction="none")
+            loss_cls += (bce * weight).sum().item()
+        prefix = "" if layer == num_layers - 1 else f"d{layer}."
+        assert out[prefix + "loss_cls"].item() == pytest.approx(2.0 * loss_cls / num_pos, rel=1e-5)
+        assert out[prefix + "loss_bbox"].item() == pytest.approx(
+            0.25 * loss_bbox / num_pos, rel=1e-5
+        )
+        total += (2.0 * loss_cls + 0.25 * loss_bbox) / num_pos
+    assert out["loss"].item() == pytest.approx(total, rel=1e-5)
