@@ -5,6 +5,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from msf3d_minimal.constants import PC_RANGE
 from msf3d_minimal.models.attention import (
     MSF3DCrossAttention,
     inverse_sigmoid,
@@ -259,3 +260,56 @@ def test_bev_planted_in_metres_reads_back_at_the_same_metres(encoder):
         empty, _ = block(q, q, ref, bev_feats=[torch.zeros_like(bev[0])])
         changed = (out - empty).abs().sum(-1)[0]  # (4,)
         assert changed[0] > 0 and torch.all(changed[1:] == 0)
+
+
+def _reference_block(blk, query, query_pos, ref, img_feats, l2i, pad_hw, bev_feats):
+    """A literal transcription of DETR3D's feature_sampling + cross-attention forward (layout
+    (B, C, Q, N, P, L), weights viewed as (B, 1, Q, N, P, L)) with the MSF3DDETR BEV branch."""
+    import torch.nn.functional as F
+
+    lo, hi = torch.tensor(PC_RANGE[:3]), torch.tensor(PC_RANGE[3:])
+    b, q, _ = ref.shape
+    pts = torch.cat([ref * (hi - lo) + lo, torch.ones(b, q, 1)], -1)  # (B, Q, 4)
+    cam = torch.matmul(l2i[:, :, None], pts[:, None, :, :, None]).squeeze(-1)  # (B, N, Q, 4)
+    mask = cam[..., 2:3] > 1e-5
+    uv = cam[..., 0:2] / torch.maximum(cam[..., 2:3], torch.ones_like(cam[..., 2:3]) * 1e-5)
+    uv = (uv / torch.tensor([pad_hw[1], pad_hw[0]]) - 0.5) * 2
+    mask = (
+        mask & (uv[..., 0:1] > -1) & (uv[..., 0:1] < 1) & (uv[..., 1:2] > -1) & (uv[..., 1:2] < 1)
+    )
+    n = l2i.shape[1]
+    mask = mask.view(b, n, 1, q, 1, 1).permute(0, 2, 3, 1, 4, 5)  # (B, 1, Q, N, 1, 1)
+    sampled = []
+    for feat in img_feats:
+        c = feat.shape[2]
+        s = F.grid_sample(feat.flatten(0, 1), uv.reshape(b * n, q, 1, 2), align_corners=False)
+        sampled.append(s.view(b, n, c, q, 1).permute(0, 2, 3, 1, 4))  # (B, C, Q, N, 1)
+    sampled = torch.stack(sampled, -1).view(b, c, q, n, 1, len(img_feats))
+    x = query + query_pos
+    w = blk.img_attention_weights(x).view(b, 1, q, n, 1, len(img_feats)).sigmoid() * mask
+    img = (sampled * w).sum(-1).sum(-1).sum(-1).permute(0, 2, 1)  # (B, Q, C)
+    grid = (ref[..., :2] * 2 - 1).view(b, q, 1, 2)
+    bev = torch.stack([F.grid_sample(f, grid, align_corners=False) for f in bev_feats], -1)
+    wb = blk.bev_attention_weights(x).view(b, 1, q, 1, len(bev_feats)).sigmoid()
+    bev = (bev * wb).sum(-1).sum(-1).permute(0, 2, 1)  # (B, Q, C)
+    fused = blk.output_proj(torch.cat([img, bev], -1))
+    return fused + query + blk.position_encoder(inverse_sigmoid(ref))
+
+
+def test_block_equals_literal_reference_with_trained_like_weights():
+    """With random (non-zero) attention-weight Linears, so that the (camera, point, level)
+    order of the weights matters (zero init makes every weight 0.5 and hides it)."""
+    seed_everything(2)
+    c, b, q = 8, 2, 40
+    blk = MSF3DCrossAttention(c, modality="fusion").eval()
+    for lin in (blk.img_attention_weights, blk.bev_attention_weights):
+        torch.nn.init.normal_(lin.weight)
+        torch.nn.init.normal_(lin.bias)
+    feats, _ = _block_inputs(b, q, c)
+    ref = torch.rand(b, q, 3) * 0.3 + 0.35  # near the rig: many (query, camera) pairs valid
+    x, pos = torch.randn(b, q, c), torch.randn(b, q, c)
+    out, aux = blk(x, pos, ref, **feats)
+    assert 0 < aux["img_mask"].float().mean() < 1
+    expect = _reference_block(blk, x, pos, ref, feats["img_feats"], feats["lidar2img"], PAD_HW,
+                              feats["bev_feats"])  # fmt: skip
+    torch.testing.assert_close(out, expect, atol=1e-5, rtol=1e-5)
