@@ -190,7 +190,11 @@ class MSF3DCrossAttention(nn.Module):
         self.init_weights()
 
     def init_weights(self) -> None:
-        """Zero attention-weight layers (sigmoid 0 = 0.5), Xavier-uniform output projection."""
+        """Zero attention-weight layers (sigmoid 0 = 0.5), Xavier-uniform output projection.
+
+        The position encoder's Linears are made Xavier-uniform by `MSF3DHead.init_weights` (as
+        the reference's transformer does for every decoder matrix); a block built on its own
+        keeps PyTorch's default init there."""
         for name in ("img_attention_weights", "bev_attention_weights"):
             if hasattr(self, name):
                 nn.init.zeros_(getattr(self, name).weight)

@@ -20,7 +20,10 @@ reference-point Linear) Xavier-uniform, then the cross-attention's own init (zer
 layers); branches keep PyTorch's default Linear init except the classification bias.
 
 Departures: batch-first tensors; DETR3D's single 10-output regression branch is replaced by the
-four MSF3DDETR branches (as the paper), whose center branch drives the refinement.
+four MSF3DDETR branches (as the paper), whose center branch drives the refinement. The reference
+builds the per-layer branches as deep copies of one branch (`_get_clones`), so all layers start
+from the same weights; here each layer's branches are initialised independently (separate
+weights either way; only the starting point differs).
 """
 
 from __future__ import annotations
