@@ -63,7 +63,7 @@ def predict_dataset(model, dataset, layers=(-1,), batch_size: int = 1, log=print
     Returns {layer: {sample_token: detection dict (LIDAR_TOP boxes) + ``lidar2ego`` and
     ``ego2global`` [4, 4] of that sample}}, samples in dataset order."""
     from msf3d_minimal.data import collate
-    from msf3d_minimal.train import to_device
+    from msf3d_minimal.distributed import to_device
 
     model.eval()
     device = next(model.parameters()).device

@@ -37,16 +37,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Sampler
-from torch.utils.data.distributed import DistributedSampler
+from torch.utils.data import DataLoader
 
 # (these names stay importable from msf3d_minimal.train, where they lived before)
 from msf3d_minimal.checkpoint import (
@@ -59,6 +56,13 @@ from msf3d_minimal.checkpoint import (
     unwrap,
 )
 from msf3d_minimal.config import Config, preset
+from msf3d_minimal.distributed import (  # (also importable from here, where they lived before)
+    ResumableSampler,
+    gather,
+    mean_over_processes,
+    setup_process,
+    to_device,
+)
 from msf3d_minimal.utils import atomic_write_text, seed_everything
 
 # ---------------------------------------------------------------------------------------
@@ -170,101 +174,6 @@ def build_scheduler(optimizer, cfg: Config, total_iters: int) -> torch.optim.lr_
     t = cfg.train
     fn = WarmupCosine(total_iters, t.warmup_iters, t.warmup_ratio, t.min_lr_ratio)
     return torch.optim.lr_scheduler.LambdaLR(optimizer, fn)
-
-
-# ---------------------------------------------------------------------------------------
-# Data order that can resume in the middle of an epoch
-# ---------------------------------------------------------------------------------------
-
-
-class ResumableSampler(Sampler):
-    """`DistributedSampler` order (seeded by seed + epoch, independent of the global RNG), minus
-    the first ``skip`` indices of this process's share: the batches a resumed run has done."""
-
-    def __init__(self, dataset, num_replicas: int, rank: int, seed: int, shuffle: bool = True):
-        self.base = DistributedSampler(
-            dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed
-        )
-        self.skip = 0
-
-    def set_epoch(self, epoch: int, skip: int = 0) -> None:
-        self.base.set_epoch(epoch)
-        self.skip = skip
-
-    def __iter__(self):
-        return iter(list(self.base)[self.skip :])
-
-    def __len__(self) -> int:
-        return len(self.base) - self.skip
-
-
-def to_device(batch, device):
-    """Move every tensor of a (nested) batch to ``device``."""
-    if torch.is_tensor(batch):
-        return batch.to(device, non_blocking=True)
-    if isinstance(batch, dict):
-        return {k: to_device(v, device) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)):
-        return type(batch)(to_device(v, device) for v in batch)
-    return batch
-
-
-# ---------------------------------------------------------------------------------------
-# Processes and devices
-# ---------------------------------------------------------------------------------------
-
-
-@dataclass
-class Context:
-    """Where this process runs."""
-
-    rank: int  # global rank (0 under a single process)
-    world_size: int  # number of processes
-    local_rank: int  # rank on this machine (the GPU index on CUDA)
-    device: torch.device
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_process(device: str = "auto") -> Context:
-    """Pick the device and, under torchrun (WORLD_SIZE > 1), join the process group: nccl on
-    CUDA (after setting this process's GPU, as nccl requires), gloo on CPU."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"--device must be cpu, cuda or auto, got {device!r}")
-    if device == "cuda":
-        if not torch.cuda.is_available():
-            raise RuntimeError("--device cuda was asked for but torch.cuda.is_available() is False")
-        torch.cuda.set_device(local)
-        dev = torch.device("cuda", local)
-    else:
-        dev = torch.device("cpu")
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
-    return Context(rank, world, local, dev)
-
-
-def _gather(obj, ctx: Context) -> list:
-    if ctx.world_size == 1:
-        return [obj]
-    out = [None] * ctx.world_size
-    dist.all_gather_object(out, obj)
-    return out
-
-
-def _mean_over_processes(values: dict, ctx: Context) -> dict:
-    if ctx.world_size == 1:
-        return values
-    keys = sorted(values)
-    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=ctx.device)
-    dist.all_reduce(t)
-    return dict(zip(keys, (t / ctx.world_size).tolist()))
 
 
 # ---------------------------------------------------------------------------------------
@@ -420,7 +329,7 @@ def train(
         say(f"resumed {resume}: epoch {epoch} step {step_in_epoch}/{iters_per_epoch}")
 
     def checkpoint(name="latest.pt"):
-        rng = _gather(rng_state(), ctx)  # collective: every process calls it
+        rng = gather(rng_state(), ctx)  # collective: every process calls it
         if ctx.main:
             progress = dict(
                 epoch=epoch,
@@ -460,7 +369,7 @@ def train(
             if global_step % log_every == 0 or step_in_epoch == iters_per_epoch or global_step == 1:
                 # mean of the steps since the last line (lr: the latest), over all processes
                 mean = {k: sum(w[k] for w in window) / len(window) for k in step}
-                mean = _mean_over_processes(dict(mean, lr=step["lr"]), ctx)
+                mean = mean_over_processes(dict(mean, lr=step["lr"]), ctx)
                 now = time.perf_counter()
                 sec_per_it = (now - t_last) / len(window)
                 mean.update(step=global_step, epoch=epoch, sec_per_it=sec_per_it)
@@ -499,7 +408,7 @@ def train(
         # (BatchNorm running stats are not compared: DDP broadcasts rank 0's buffers at each
         # forward, so after the last step each process holds its own; rank 0's are saved.)
         checksum = float(sum(p.detach().double().sum() for p in unwrap(model).parameters()))
-        history["replica_checksums"] = _gather(checksum, ctx)
+        history["replica_checksums"] = gather(checksum, ctx)
     if ctx.main:
         save_checkpoint(out_dir / "final.pt", model, cfg)  # slim: config + weights
         atomic_write_text(out_dir / "history.json", json.dumps(history, indent=1))
