@@ -143,6 +143,29 @@ def test_realistic_cloud_against_oracle():
         check_equal(ours, oracle(pts.numpy(), vs, PC_RANGE, mp, 500))
 
 
+def test_huge_grid_uses_int64_keys_against_oracle():
+    # 0.5 mm cells over the full range: 204800 x 204800 x 16 cells, past 2**31, so the linear
+    # keys fall back to int64; the result must not change
+    vs = (0.0005, 0.0005, 0.5)
+    nx, ny, nz = grid_size(vs, PC_RANGE)
+    assert nx * ny * nz > 2**31
+    g = torch.Generator().manual_seed(4)
+    pts = torch.cat([(torch.rand(300, 3, generator=g) - 0.5) * 120, torch.rand(300, 1)], 1)
+    pts = torch.cat([pts, pts[:50], pts[:5] + 1e-4])  # duplicates and near-duplicates
+    pts[:, 2] = pts[:, 2].clamp(-6, 4)
+    for mp, mv in [(2, 1000), (1, 40)]:
+        check_equal(voxelize(pts, vs, PC_RANGE, mp, mv), oracle(pts.numpy(), vs, PC_RANGE, mp, mv))
+
+
+def test_float64_points_keep_their_dtype():
+    pts = realistic_cloud(2000, seed=5)
+    vs, mp, _ = SETTINGS["pillar"]
+    v64, c64, n64 = voxelize(pts.double(), vs, PC_RANGE, mp, 300)
+    v32, c32, n32 = voxelize(pts, vs, PC_RANGE, mp, 300)
+    assert v64.dtype == torch.float64  # cells follow the float32 rule, the features are kept
+    assert torch.equal(c64, c32) and torch.equal(n64, n32) and torch.equal(v64.float(), v32)
+
+
 @pytest.mark.parametrize(
     "points, match",
     [

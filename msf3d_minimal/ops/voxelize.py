@@ -112,20 +112,21 @@ def voxelize(
     group_size = torch.diff(group_start, append=group_start.new_tensor([n_in]))  # (G,)
     first_row = order[group_start]  # (G,) input row of each group's first point
 
-    # 3. voxels numbered by their first point: write each group id at its first row of an
-    #    input-length table, then read the table back in row order (no second sort)
-    #    (int32 ids: half the memory traffic of int64)
-    group_ids = torch.arange(len(first_row), dtype=torch.int32, device=device)  # (G,)
-    group_at_row = torch.full((P,), -1, dtype=torch.int32, device=device)  # (P,) -1: no group
-    group_at_row.index_copy_(0, first_row, group_ids)
-    voxel_group = group_at_row.masked_select(group_at_row >= 0)[:max_voxels]  # (V,) in row order
-    start = group_start[voxel_group]  # (V,) sorted position of each voxel's first point
-    num_points = group_size[voxel_group].clamp_(max=max_points)  # (V,) points kept per voxel
-    coords = cell.index_select(0, order[start]).flip(1).int()  # (V, 3) z, y, x
+    # 3. voxels numbered by their first point: write each group's start and size at the
+    #    group's first input row of two input-length tables; the rows that got an entry, read
+    #    in row order, are the voxels in the order of their first point (no second sort)
+    start_at_row = torch.full((P,), -1, dtype=torch.int64, device=device)  # (P,) -1: no group
+    start_at_row.index_copy_(0, first_row, group_start)
+    size_at_row = torch.empty(P, dtype=torch.int64, device=device)  # read at first rows only
+    size_at_row.index_copy_(0, first_row, group_size)
+    voxel_row = (start_at_row >= 0).nonzero()[:max_voxels, 0]  # (V,) first input row, rising
+    start = start_at_row[voxel_row]  # (V,) sorted position of each voxel's first point
+    num_points = size_at_row[voxel_row].clamp_(max=max_points)  # (V,) points kept per voxel
+    coords = cell.index_select(0, voxel_row).flip(1).int()  # (V, 3) z, y, x
 
     # 4. copy the kept points into their slots: the k-th kept point overall is point r of
     #    voxel v, taken from sorted position start[v] + r and put in flat slot v * M + r
-    num_voxels, kept = len(voxel_group), int(num_points.sum())
+    num_voxels, kept = len(voxel_row), int(num_points.sum())
     first_kept = torch.cumsum(num_points, 0) - num_points  # (V,) index k of each voxel's point 0
     rank = torch.arange(kept, device=device)  # (K,) turned into r by subtracting first_kept
     src = order[torch.repeat_interleave(start - first_kept, num_points, output_size=kept) + rank]
