@@ -12,11 +12,13 @@ hard voxelization):
 
 How it is vectorised: one stable sort of the points by their linear cell key groups the points
 of each voxel together in input order (step 3 is the rank inside a group); the first point of
-each group (its smallest index, thanks to the stable sort) gives the voxel order of step 2 by
-reading an input-length table of "group id at its first row" back in row order. The kept
+each group (its smallest index, thanks to the stable sort) gives the voxel order of step 2:
+the group's start and size are written at that input row of two input-length tables, and the
+rows that got an entry, read in row order, are the voxels in first-point order. The kept
 points are then gathered voxel by voxel (``repeat_interleave`` over the kept counts), so the
-per-point work after the sort touches only the K <= P points that survive the caps. spconv does
-the same with a hash table and a serial loop in C++; the sort gives the same numbering.
+work after the sort touches each group once and only the K <= P points that survive the caps.
+spconv does the same with a hash table and a serial loop in C++; the sort gives the same
+numbering. The float32 cell rule and every output are exactly spconv's; only the route differs.
 """
 
 from __future__ import annotations
@@ -125,7 +127,8 @@ def voxelize(
     coords = cell.index_select(0, voxel_row).flip(1).int()  # (V, 3) z, y, x
 
     # 4. copy the kept points into their slots: the k-th kept point overall is point r of
-    #    voxel v, taken from sorted position start[v] + r and put in flat slot v * M + r
+    #    voxel v, taken from sorted position start[v] + r and put in flat slot
+    #    v * max_points + r (r = k - first_kept[v]); empty slots stay zero
     num_voxels, kept = len(voxel_row), int(num_points.sum())
     first_kept = torch.cumsum(num_points, 0) - num_points  # (V,) index k of each voxel's point 0
     rank = torch.arange(kept, device=device)  # (K,) turned into r by subtracting first_kept
