@@ -448,7 +448,7 @@ def parse_checkpoint_arg(text: str) -> tuple[str, str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from msf3d_minimal.predict import add_runtime_options
+    from msf3d_minimal.cli import add_runtime_options
 
     p = argparse.ArgumentParser(
         prog="msf3d miniature",
@@ -486,7 +486,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from msf3d_minimal.predict import apply_runtime_options, check_output_file
+    from msf3d_minimal.cli import apply_runtime_options, check_output_file
     from msf3d_minimal.utils import atomic_write_text
 
     args = build_parser().parse_args(argv)

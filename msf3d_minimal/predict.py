@@ -23,9 +23,10 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from msf3d_minimal.errors import InputValueError, NotWritableError, add_debug_option, run_command
+from msf3d_minimal.cli import add_runtime_options, apply_runtime_options, check_output_file
+from msf3d_minimal.errors import add_debug_option, run_command
 from msf3d_minimal.eval.export import write_submission
-from msf3d_minimal.utils import check_writable_dir, progress
+from msf3d_minimal.utils import progress
 
 
 def decode_layers(model, outputs: dict, batch: dict, layers, topk: int | None = None) -> dict:
@@ -167,39 +168,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_runtime_options(p, devices=("cpu", "cuda"), default_device="cpu")
     add_debug_option(p)
     return p
-
-
-def add_runtime_options(p: argparse.ArgumentParser, devices=(), default_device=None) -> None:
-    """The options every command that runs a model shares (predict, demo, train): ``--device``
-    (one of ``devices``; left out when there are none) and ``--threads``. Apply them with
-    `apply_runtime_options`."""
-    if devices:
-        p.add_argument("--device", default=default_device, choices=list(devices))
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def apply_runtime_options(args: argparse.Namespace) -> None:
-    """Set ``--threads``; refuse ``--threads`` below 1 and ``--device cuda`` on a machine
-    without CUDA (InputValueError)."""
-    if args.threads is not None and args.threads < 1:
-        raise InputValueError(f"--threads must be >= 1, got {args.threads}")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if getattr(args, "device", None) == "cuda" and not torch.cuda.is_available():
-        raise InputValueError("--device cuda was asked for but torch.cuda.is_available() is False")
-
-
-def check_output_file(path, what: str = "--out") -> Path:
-    """Check before predicting that the file ``path`` can be written: its folder is writable
-    and it is not itself a folder (NotWritableError naming ``what``)."""
-    path = Path(path)
-    if path.is_dir():
-        raise NotWritableError(f"{what} {path} is a folder; give the file to write")
-    if path.parent.exists() and not path.parent.is_dir():
-        raise NotWritableError(f"{what} {path}: {path.parent} is a file, not a folder")
-    check_writable_dir(path.parent, what=f"{what} {path}: folder")
-    return path
 
 
 def main(argv=None) -> int:

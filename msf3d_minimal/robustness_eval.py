@@ -228,7 +228,7 @@ def parse_checkpoint(text: str) -> tuple[str, str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from msf3d_minimal.predict import add_runtime_options
+    from msf3d_minimal.cli import add_runtime_options
 
     width = max(map(len, FAULTS))
     listing = "\n".join(f"  {n:<{width}}  {s.level_text}; default levels "
@@ -272,7 +272,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from msf3d_minimal.predict import apply_runtime_options
+    from msf3d_minimal.cli import apply_runtime_options
     from msf3d_minimal.utils import check_writable_dir
 
     args = build_parser().parse_args(argv)

@@ -44,6 +44,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -61,9 +62,11 @@ from msf3d_minimal.checkpoint import (
     set_rng_state,
     unwrap,
 )
+from msf3d_minimal.cli import add_runtime_options, apply_overrides, apply_runtime_options
 from msf3d_minimal.config import PRESETS, Config, preset
 from msf3d_minimal.data.augment import augment_batch
 from msf3d_minimal.distributed import (  # (also importable from here, where they lived before)
+    Context,
     ResumableSampler,
     gather,
     mean_over_processes,
@@ -79,38 +82,20 @@ from msf3d_minimal.utils import atomic_write_text, check_writable_dir, progress,
 # ---------------------------------------------------------------------------------------
 
 
-def _optional(module: str, name: str):
-    """``msf3d_minimal.models.<module>.<name>``, or None when that part of the model is absent."""
-    import importlib
-
-    try:
-        return getattr(importlib.import_module(f"msf3d_minimal.models.{module}"), name)
-    except (ImportError, AttributeError):
-        return None
-
-
 def _lr_mult_prefixes(model: torch.nn.Module, cfg: Config) -> list[tuple[str, str, float]]:
-    """(group name, parameter-name prefix, lr multiplier) for the camera backbone and the LiDAR
-    encoder of ``model``, found by module type so that the detector's attribute names may change.
-    """
-    FPN, ResNet, LidarBranch = (
-        _optional("fpn", "FPN"),
-        _optional("resnet", "ResNet"),
-        _optional("lidar_branch", "LidarBranch"),
-    )
+    """(group name, parameter-name prefix, lr multiplier) of the detector's image backbone
+    (``camera_branch.backbone``) and LiDAR encoder (every child of ``lidar_branch`` but its
+    ``neck``); a model without these branches has none."""
     found = []
-    modules = dict(model.named_modules())
-    cams = [n for n, m in modules.items() if ResNet and isinstance(m, ResNet)]
-    if cams:  # outermost ResNet = the image backbone
-        found.append(
-            ("camera_backbone", f"{cams[0]}." if cams[0] else "", float(cfg.camera.lr_mult))
-        )
-    lidars = [n for n, m in modules.items() if LidarBranch and isinstance(m, LidarBranch)]
-    if lidars:
-        for child_name, child in modules[lidars[0]].named_children():
-            if not (FPN and isinstance(child, FPN)):
-                prefix = f"{lidars[0]}.{child_name}." if lidars[0] else f"{child_name}."
-                found.append(("lidar_encoder", prefix, float(cfg.lidar.lr_mult)))
+    if getattr(model, "camera_branch", None) is not None:
+        found.append(("camera_backbone", "camera_branch.backbone.", float(cfg.camera.lr_mult)))
+    lidar = getattr(model, "lidar_branch", None)
+    if lidar is not None:
+        found += [
+            ("lidar_encoder", f"lidar_branch.{name}.", float(cfg.lidar.lr_mult))
+            for name, _ in lidar.named_children()
+            if name != "neck"
+        ]
     return found
 
 
@@ -240,6 +225,52 @@ def _fmt(step_log: dict) -> str:
 # ---------------------------------------------------------------------------------------
 
 
+@dataclass
+class TrainingRun:
+    """Everything one training process holds: what `build_run` makes, `restore_run` fills in
+    from a ``latest.pt``, and `run_epoch` advances. ``position()`` is where the run stands."""
+
+    cfg: Config
+    ctx: Context  # rank, world size, device
+    out_dir: Path
+    dataset: torch.utils.data.Dataset
+    sampler: ResumableSampler
+    loader: DataLoader
+    model: torch.nn.Module  # DDP-wrapped with several processes
+    criterion: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    teacher: torch.nn.Module | None = None
+    distiller: torch.nn.Module | None = None
+    epoch: int = 0
+    step_in_epoch: int = 0
+    global_step: int = 0
+    history: dict = field(default_factory=lambda: {"steps": [], "val": []})
+    step_rng: object = None  # RNG state after the last completed step (single process)
+
+    def __post_init__(self):
+        # fixed here: a resumed epoch's sampler skips the steps done, and the loader shrinks
+        self.iters_per_epoch = len(self.loader)
+
+    def position(self) -> dict:
+        return dict(
+            epoch=self.epoch,
+            step_in_epoch=self.step_in_epoch,
+            global_step=self.global_step,
+            world_size=self.ctx.world_size,
+            iters_per_epoch=self.iters_per_epoch,
+        )
+
+    def checkpoint(self, name: str = "latest.pt") -> None:
+        """Write the resumable checkpoint (collective: every process calls it)."""
+        rng = gather(rng_state(), self.ctx)
+        if self.ctx.main:
+            save_checkpoint(
+                self.out_dir / name, self.model, self.cfg, self.optimizer, self.scheduler,
+                self.position(), rng, self.history,
+            )  # fmt: skip
+
+
 def train(
     cfg: Config,
     dataroot,
@@ -272,13 +303,8 @@ def train(
     sensor file of the splits exists (InputError subclasses naming the culprit). An exception
     during the loop first writes ``latest.pt`` (single process), so that ``resume`` continues
     from the last completed step; Ctrl-C and kills keep the last periodic checkpoint."""
-    from msf3d_minimal.data import NuScenesDataset, collate
-    from msf3d_minimal.loss import DistillationLoss, SetCriterion
-    from msf3d_minimal.models import build_detector
-
     ctx = setup_process(device)
     say = log if ctx.main else (lambda *a, **k: None)
-    out_dir = Path(out_dir)
     ckpt = load_checkpoint(resume) if resume else None
     if ckpt is not None:
         if "progress" not in ckpt or "optimizer" not in ckpt:
@@ -287,14 +313,60 @@ def train(
                 "resume from a latest.pt, or start from it with --init-from"
             )
         cfg = Config.from_dict(ckpt["config"])
+    data = dict(dataroot=dataroot, version=version, split=split, val_split=val_split)
+    run = build_run(
+        cfg, ctx, out_dir, data, max_samples, init_from if ckpt is None else (), teacher, say
+    )
+    if ckpt is not None:
+        restore_run(run, ckpt, resume, say)
+
+    n_params = sum(p.numel() for p in run.model.parameters())
+    say(
+        f"train {cfg.name}/{cfg.modality}: {len(run.dataset)} samples, {ctx.world_size} "
+        f"process(es) on {ctx.device}, {run.iters_per_epoch} it/epoch x {cfg.train.epochs} "
+        f"epochs, {n_params / 1e6:.2f} M parameters"
+    )
+    start_step = run.global_step
+    try:
+        while run.epoch < cfg.train.epochs:
+            if not run_epoch(run, max_steps, ckpt_every, log_every, quiet, say):
+                say(
+                    f"stopped after {run.global_step} steps (--max-steps); resume with "
+                    f"--resume {run.out_dir / 'latest.pt'}"
+                )
+                return run.history
+            run.epoch, run.step_in_epoch = run.epoch + 1, 0
+            if val_split is not None and ctx.main:
+                validate(run, dataroot, version, val_split, say)
+            run.checkpoint()
+    except Exception:
+        # a failed step, a corrupt file, a full disk at the val: keep the completed steps
+        if ctx.world_size == 1 and run.global_step > start_step and run.step_rng is not None:
+            _save_after_failure(run, say)
+        raise
+    finish(run, say)
+    return run.history
+
+
+def build_run(cfg, ctx, out_dir, data: dict, max_samples, init_from, teacher, say) -> TrainingRun:
+    """The dataset (first ``max_samples`` of ``data["split"]``), its resumable sampler and
+    loader, the model (copied from ``init_from``; DDP-wrapped with several processes), the set
+    criterion, an optional distillation teacher, AdamW and the schedule. ``data``: dataroot,
+    version, split, val_split. Runs `preflight` before building anything costly."""
+    from msf3d_minimal.data import NuScenesDataset, collate
+    from msf3d_minimal.loss import DistillationLoss, SetCriterion
+    from msf3d_minimal.models import build_detector
+
     check_modality_dropout(cfg)
     seed_everything(cfg.train.seed + ctx.rank)
-
+    dataroot, version, split = data["dataroot"], data["version"], data["split"]
     dataset = NuScenesDataset.from_config(cfg, dataroot, version, split=split)
     if len(dataset) == 0:
         raise InputValueError(f"split {split!r} of {dataroot} ({version}) has no samples")
     used = range(len(dataset) if max_samples is None else min(max_samples, len(dataset)))
-    preflight(cfg, dataset, dataroot, version, out_dir, val_split, init_from, teacher, used, ctx)
+    preflight(
+        cfg, dataset, dataroot, version, out_dir, data["val_split"], init_from, teacher, used, ctx
+    )
     if max_samples is not None:  # the first N samples of the split (quick runs, tests)
         dataset = torch.utils.data.Subset(dataset, used)
     sampler = ResumableSampler(dataset, ctx.world_size, ctx.rank, seed=cfg.train.seed)
@@ -308,14 +380,11 @@ def train(
         num_workers=cfg.train.num_workers,
         generator=torch.Generator().manual_seed(cfg.train.seed + ctx.rank),
     )
-    iters_per_epoch = len(loader)
-    total_iters = iters_per_epoch * cfg.train.epochs
-
     try:
         model = build_detector(cfg).to(ctx.device)
     except (ValueError, TypeError, KeyError) as e:  # a --set combination no model can have
         raise InputValueError(f"config {cfg.name}/{cfg.modality} builds no model: {e}") from e
-    if init_from and ckpt is None:
+    if init_from:
         init_from_checkpoints(model, init_from, log=say)
     criterion = SetCriterion.from_config(cfg.loss, num_classes=cfg.head.num_classes)
     teacher_model = distiller = None
@@ -326,164 +395,151 @@ def train(
         teacher_model.requires_grad_(False)
         distiller = DistillationLoss.from_config(cfg.loss, criterion)
     optimizer = build_optimizer(model, cfg)
-    scheduler = build_scheduler(optimizer, cfg, total_iters)
+    scheduler = build_scheduler(optimizer, cfg, len(loader) * cfg.train.epochs)
     if ctx.world_size > 1:
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    return TrainingRun(
+        cfg, ctx, Path(out_dir), dataset, sampler, loader, model, criterion, optimizer,
+        scheduler, teacher_model, distiller,
+    )  # fmt: skip
 
-    epoch, step_in_epoch, global_step, history = 0, 0, 0, {"steps": [], "val": []}
-    if ckpt is not None:
-        unwrap(model).load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        p = ckpt["progress"]
-        if p["world_size"] != ctx.world_size:
-            raise InputValueError(
-                f"{resume} was written by {p['world_size']} processes; resume it "
-                f"with as many (now {ctx.world_size}) to keep the data order"
-            )
-        if p.get("iters_per_epoch", iters_per_epoch) != iters_per_epoch:
-            raise InputValueError(
-                f"{resume} had {p['iters_per_epoch']} iterations per epoch, this "
-                f"dataset gives {iters_per_epoch}: resume on the same data"
-            )
-        epoch, step_in_epoch, global_step = p["epoch"], p["step_in_epoch"], p["global_step"]
-        history = ckpt.get("history", history)
-        set_rng_state(ckpt["rng"][ctx.rank])
-        say(f"resumed {resume}: epoch {epoch} step {step_in_epoch}/{iters_per_epoch}")
 
-    def position() -> dict:  # where the run stands, for --resume
-        return dict(
-            epoch=epoch,
-            step_in_epoch=step_in_epoch,
-            global_step=global_step,
-            world_size=ctx.world_size,
-            iters_per_epoch=iters_per_epoch,
+def restore_run(run: TrainingRun, ckpt: dict, resume, say) -> None:
+    """Load weights, optimiser, schedule, position, history and RNG state from a ``latest.pt``
+    (refused when it was written by another number of processes or for other data)."""
+    unwrap(run.model).load_state_dict(ckpt["model"])
+    run.optimizer.load_state_dict(ckpt["optimizer"])
+    run.scheduler.load_state_dict(ckpt["scheduler"])
+    p = ckpt["progress"]
+    if p["world_size"] != run.ctx.world_size:
+        raise InputValueError(
+            f"{resume} was written by {p['world_size']} processes; resume it "
+            f"with as many (now {run.ctx.world_size}) to keep the data order"
         )
+    if p.get("iters_per_epoch", run.iters_per_epoch) != run.iters_per_epoch:
+        raise InputValueError(
+            f"{resume} had {p['iters_per_epoch']} iterations per epoch, this "
+            f"dataset gives {run.iters_per_epoch}: resume on the same data"
+        )
+    run.epoch, run.step_in_epoch, run.global_step = (
+        p["epoch"], p["step_in_epoch"], p["global_step"],
+    )  # fmt: skip
+    run.history = ckpt.get("history", run.history)
+    set_rng_state(ckpt["rng"][run.ctx.rank])
+    say(f"resumed {resume}: epoch {run.epoch} step {run.step_in_epoch}/{run.iters_per_epoch}")
 
-    def checkpoint(name="latest.pt"):
-        rng = gather(rng_state(), ctx)  # collective: every process calls it
-        if ctx.main:
-            save_checkpoint(
-                out_dir / name, model, cfg, optimizer, scheduler, position(), rng, history
-            )
 
-    n_params = sum(p.numel() for p in model.parameters())
-    say(
-        f"train {cfg.name}/{cfg.modality}: {len(dataset)} samples, {ctx.world_size} process(es) "
-        f"on {ctx.device}, {iters_per_epoch} it/epoch x {cfg.train.epochs} epochs, "
-        f"{n_params / 1e6:.2f} M parameters"
+def run_epoch(run: TrainingRun, max_steps, ckpt_every: int, log_every: int, quiet, say) -> bool:
+    """The rest of epoch ``run.epoch`` from ``run.step_in_epoch``: augment, step, log the mean
+    of every ``log_every`` steps into ``run.history``, checkpoint every ``ckpt_every`` steps.
+    Returns False when ``max_steps`` stopped it (after writing ``latest.pt``)."""
+    cfg, ctx = run.cfg, run.ctx
+    run.sampler.set_epoch(run.epoch, skip=run.step_in_epoch * cfg.train.batch_size)
+    bar = progress(
+        total=run.iters_per_epoch,
+        initial=run.step_in_epoch,
+        desc=f"epoch {run.epoch + 1}/{cfg.train.epochs}",
+        quiet=quiet or not ctx.main,
     )
-    t_last, window = time.perf_counter(), []
-    step_rng, start_step = None, global_step  # RNG state after the last completed step
-    try:
-        while epoch < cfg.train.epochs:
-            sampler.set_epoch(epoch, skip=step_in_epoch * cfg.train.batch_size)
-            bar = progress(
-                total=iters_per_epoch,
-                initial=step_in_epoch,
-                desc=f"epoch {epoch + 1}/{cfg.train.epochs}",
-                quiet=quiet or not ctx.main,
-            )
-            for batch in loader:
-                if cfg.augment.enabled:  # seeded by the step: a resumed run augments identically
-                    rng = np.random.default_rng([cfg.train.seed, ctx.rank, global_step])
-                    batch = augment_batch(batch, cfg.augment, rng, cfg.data.pc_range)
-                if cfg.train.modality_dropout > 0:  # seeded by the step too (own stream)
-                    batch = modality_dropout_for_step(batch, cfg, ctx.rank, global_step)
-                batch = to_device(batch, ctx.device)
-                step = train_step(
-                    model,
-                    criterion,
-                    batch,
-                    optimizer,
-                    scheduler,
-                    cfg.train.grad_clip,
-                    teacher_model,
-                    distiller,
-                )
-                step_in_epoch += 1
-                global_step += 1
-                if ctx.world_size == 1:  # cheap (a few KB); what a save after a failure needs
-                    step_rng = rng_state()
-                window.append(step)
-                bar.update()
-                bar.set_postfix(loss=f"{step['loss']:.3g}", lr=f"{step['lr']:.2g}", refresh=False)
-                if (
-                    global_step % log_every == 0
-                    or step_in_epoch == iters_per_epoch
-                    or global_step == 1
-                ):
-                    # mean of the steps since the last line (lr: the latest), over all processes
-                    mean = {k: sum(w[k] for w in window) / len(window) for k in step}
-                    mean = mean_over_processes(dict(mean, lr=step["lr"]), ctx)
-                    now = time.perf_counter()
-                    sec_per_it = (now - t_last) / len(window)
-                    mean.update(step=global_step, epoch=epoch, sec_per_it=sec_per_it)
-                    history["steps"].append(mean)
-                    say(
-                        f"epoch {epoch + 1}/{cfg.train.epochs} it {step_in_epoch}/{iters_per_epoch}  "
-                        f"{_fmt(mean)}  {sec_per_it:.2f} s/it"
-                    )
-                    t_last, window = now, []
-                if ckpt_every and global_step % ckpt_every == 0:
-                    checkpoint()
-                if max_steps is not None and global_step >= max_steps:
-                    checkpoint()
-                    say(
-                        f"stopped after {global_step} steps (--max-steps); resume with "
-                        f"--resume {out_dir / 'latest.pt'}"
-                    )
-                    bar.close()
-                    return history
-            bar.close()
-            epoch, step_in_epoch = epoch + 1, 0
-            if val_split is not None and ctx.main:
-                metrics = evaluate_split(
-                    unwrap(model), cfg, dataroot, version, val_split, out_dir / f"val_epoch{epoch}"
-                )
-                tp = {k: float(v) for k, v in metrics["tp_errors"].items()}
-                history["val"].append(
-                    {"epoch": epoch, "nd_score": float(metrics["nd_score"]),
-                     "mean_ap": float(metrics["mean_ap"]), **tp}
-                )  # fmt: skip
-                say(
-                    f"epoch {epoch} val ({val_split}): NDS {metrics['nd_score']:.4f} "
-                    f"mAP {metrics['mean_ap']:.4f}"
-                )
-            checkpoint()
-            t_last = time.perf_counter()  # s/it counts training only
-    except Exception:
-        # a failed step, a corrupt file, a full disk at the val: keep the completed steps
-        if ctx.world_size == 1 and global_step > start_step and step_rng is not None:
-            _save_after_failure(
-                out_dir, model, cfg, optimizer, scheduler, step_rng, history, position(), say
-            )
-        raise
-    if ctx.world_size > 1:  # DDP keeps the replicas' parameters equal; check it, it is cheap
+    t_last, window = time.perf_counter(), []  # s/it counts training steps only
+    with bar:
+        for batch in run.loader:
+            if cfg.augment.enabled:  # seeded by the step: a resumed run augments identically
+                rng = np.random.default_rng([cfg.train.seed, ctx.rank, run.global_step])
+                batch = augment_batch(batch, cfg.augment, rng, cfg.data.pc_range)
+            if cfg.train.modality_dropout > 0:  # seeded by the step too (own stream)
+                batch = modality_dropout_for_step(batch, cfg, ctx.rank, run.global_step)
+            batch = to_device(batch, ctx.device)
+            step = train_step(
+                run.model, run.criterion, batch, run.optimizer, run.scheduler,
+                cfg.train.grad_clip, run.teacher, run.distiller,
+            )  # fmt: skip
+            run.step_in_epoch += 1
+            run.global_step += 1
+            if ctx.world_size == 1:  # cheap (a few KB); what a save after a failure needs
+                run.step_rng = rng_state()
+            window.append(step)
+            bar.update()
+            bar.set_postfix(loss=f"{step['loss']:.3g}", lr=f"{step['lr']:.2g}", refresh=False)
+            last = run.step_in_epoch == run.iters_per_epoch
+            if run.global_step % log_every == 0 or last or run.global_step == 1:
+                t_last = _log_window(run, window, t_last, say)
+                window = []
+            if ckpt_every and run.global_step % ckpt_every == 0:
+                run.checkpoint()
+            if max_steps is not None and run.global_step >= max_steps:
+                run.checkpoint()
+                return False
+    return True
+
+
+def _log_window(run: TrainingRun, window: list[dict], t_last: float, say) -> float:
+    """Append the mean of the steps since the last line (lr: the latest; over all processes)
+    to the history and print it; returns the time it was taken."""
+    mean = {k: sum(w[k] for w in window) / len(window) for k in window[-1]}
+    mean = mean_over_processes(dict(mean, lr=window[-1]["lr"]), run.ctx)
+    now = time.perf_counter()
+    sec_per_it = (now - t_last) / len(window)
+    mean.update(step=run.global_step, epoch=run.epoch, sec_per_it=sec_per_it)
+    run.history["steps"].append(mean)
+    say(
+        f"epoch {run.epoch + 1}/{run.cfg.train.epochs} it {run.step_in_epoch}/"
+        f"{run.iters_per_epoch}  {_fmt(mean)}  {sec_per_it:.2f} s/it"
+    )
+    return now
+
+
+def validate(run: TrainingRun, dataroot, version: str, val_split: str, say) -> None:
+    """Score the model on ``val_split`` after epoch ``run.epoch`` into ``run.history["val"]``."""
+    metrics = evaluate_split(
+        unwrap(run.model), run.cfg, dataroot, version, val_split,
+        run.out_dir / f"val_epoch{run.epoch}",
+    )  # fmt: skip
+    tp = {k: float(v) for k, v in metrics["tp_errors"].items()}
+    run.history["val"].append(
+        {"epoch": run.epoch, "nd_score": float(metrics["nd_score"]),
+         "mean_ap": float(metrics["mean_ap"]), **tp}
+    )  # fmt: skip
+    say(
+        f"epoch {run.epoch} val ({val_split}): NDS {metrics['nd_score']:.4f} "
+        f"mAP {metrics['mean_ap']:.4f}"
+    )
+
+
+def finish(run: TrainingRun, say) -> None:
+    """After the last epoch: check that DDP replicas agree, write ``final.pt`` (config +
+    weights) and ``history.json``."""
+    if run.ctx.world_size > 1:  # DDP keeps the replicas' parameters equal; check it, it is cheap
         # (BatchNorm running stats are not compared: DDP broadcasts rank 0's buffers at each
         # forward, so after the last step each process holds its own; rank 0's are saved.)
-        checksum = float(sum(p.detach().double().sum() for p in unwrap(model).parameters()))
-        history["replica_checksums"] = gather(checksum, ctx)
-    if ctx.main:
-        save_checkpoint(out_dir / "final.pt", model, cfg)  # slim: config + weights
-        atomic_write_text(out_dir / "history.json", json.dumps(history, indent=1))
-        say(f"done: {out_dir / 'final.pt'} (weights + config), {out_dir / 'latest.pt'} (resumable)")
-    return history
+        params = unwrap(run.model).parameters()
+        checksum = float(sum(p.detach().double().sum() for p in params))
+        run.history["replica_checksums"] = gather(checksum, run.ctx)
+    if run.ctx.main:
+        save_checkpoint(run.out_dir / "final.pt", run.model, run.cfg)  # slim: config + weights
+        atomic_write_text(run.out_dir / "history.json", json.dumps(run.history, indent=1))
+        say(
+            f"done: {run.out_dir / 'final.pt'} (weights + config), "
+            f"{run.out_dir / 'latest.pt'} (resumable)"
+        )
 
 
-def _save_after_failure(out_dir, model, cfg, optimizer, scheduler, rng, history, progress, say):
+def _save_after_failure(run: TrainingRun, say) -> None:
     """Write ``latest.pt`` (atomically) at the last completed step after the loop failed, so
     that ``--resume`` continues from there; a failure of this save is reported, not raised
     (the loop's own exception is the one to see)."""
-    path = Path(out_dir) / "latest.pt"
+    path = run.out_dir / "latest.pt"
     try:
-        save_checkpoint(path, model, cfg, optimizer, scheduler, progress, [rng], history)
+        save_checkpoint(
+            path, run.model, run.cfg, run.optimizer, run.scheduler, run.position(),
+            [run.step_rng], run.history,
+        )  # fmt: skip
     except Exception as err:
         say(f"training failed, and writing {path} failed too: {err}")
         return
     say(
-        f"training failed after step {progress['global_step']}; wrote {path}: fix the cause "
+        f"training failed after step {run.global_step}; wrote {path}: fix the cause "
         f"and continue with --resume {path}"
     )
 
@@ -522,20 +578,7 @@ def evaluate_split(model, cfg: Config, dataroot, version: str, split: str, out_d
 # ---------------------------------------------------------------------------------------
 
 
-def apply_overrides(cfg: Config, assignments) -> Config:
-    """``--set section.field=value`` strings applied with `Config.set` (each value converted
-    to its field's type and range-checked there; InputValueError / InputKeyError naming it)."""
-    for a in assignments or ():
-        if "=" not in a:
-            raise InputValueError(f"--set expects section.field=value, got {a!r}")
-        key, value = a.split("=", 1)
-        cfg.set(key.strip(), value.strip())
-    return cfg
-
-
 def build_parser() -> argparse.ArgumentParser:
-    from msf3d_minimal.predict import add_runtime_options  # shared by the model-running commands
-
     p = argparse.ArgumentParser(
         prog="msf3d train",
         description="Train an MSF3DDETR model (single process, or several under torchrun).",
@@ -578,8 +621,6 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from msf3d_minimal.predict import apply_runtime_options
-
     args = build_parser().parse_args(argv)
     if args.resume and (args.overrides or args.preset != "tiny" or args.init_from):
         raise InputValueError(

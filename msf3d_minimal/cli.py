@@ -1,0 +1,61 @@
+"""Command-line options that several commands share, in one place.
+
+``python -m msf3d_minimal COMMAND`` dispatches to the module that owns each command
+(`msf3d_minimal.__main__`); the commands that run a model (demo, predict, train, miniature,
+robustness) take the same runtime options from here, and the commands that write one file
+check it here before their long work starts. Error reporting (``--debug``, exit codes) lives in
+`msf3d_minimal.errors`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from msf3d_minimal.errors import InputValueError, NotWritableError
+from msf3d_minimal.utils import check_writable_dir
+
+
+def add_runtime_options(p: argparse.ArgumentParser, devices=(), default_device=None) -> None:
+    """``--device`` (one of ``devices``; left out when there are none), ``--threads`` and
+    ``--quiet``. Apply them with `apply_runtime_options`."""
+    if devices:
+        p.add_argument("--device", default=default_device, choices=list(devices))
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def apply_runtime_options(args: argparse.Namespace) -> None:
+    """Set ``--threads``; refuse ``--threads`` below 1 and ``--device cuda`` on a machine
+    without CUDA (InputValueError)."""
+    import torch  # (the metric's commands never come here and import without torch)
+
+    if args.threads is not None and args.threads < 1:
+        raise InputValueError(f"--threads must be >= 1, got {args.threads}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if getattr(args, "device", None) == "cuda" and not torch.cuda.is_available():
+        raise InputValueError("--device cuda was asked for but torch.cuda.is_available() is False")
+
+
+def apply_overrides(cfg, assignments):
+    """``--set section.field=value`` strings applied with `Config.set` (each value converted
+    to its field's type and range-checked there; InputValueError / InputKeyError naming it)."""
+    for a in assignments or ():
+        if "=" not in a:
+            raise InputValueError(f"--set expects section.field=value, got {a!r}")
+        key, value = a.split("=", 1)
+        cfg.set(key.strip(), value.strip())
+    return cfg
+
+
+def check_output_file(path, what: str = "--out") -> Path:
+    """Check before predicting that the file ``path`` can be written: its folder is writable
+    and it is not itself a folder (NotWritableError naming ``what``)."""
+    path = Path(path)
+    if path.is_dir():
+        raise NotWritableError(f"{what} {path} is a folder; give the file to write")
+    if path.parent.exists() and not path.parent.is_dir():
+        raise NotWritableError(f"{what} {path}: {path.parent} is a file, not a folder")
+    check_writable_dir(path.parent, what=f"{what} {path}: folder")
+    return path
