@@ -189,6 +189,18 @@ def test_bad_inputs_raise_clear_errors():
             {"cls_logits": outputs["cls_logits"][..., :3], "box_code": outputs["box_code"]},
             make_targets([1]),
         )
+    # the GT is validated once, here, where it enters the loss (the matcher trusts it)
+    one = make_targets([3])[0]
+    with pytest.raises(ValueError, match="gt_code"):
+        crit(outputs, [dict(one, gt_code=one["gt_code"][:, :9])])
+    with pytest.raises(ValueError, match="gt_labels"):
+        crit(outputs, [dict(one, gt_labels=one["gt_labels"].float())])
+    with pytest.raises(ValueError, match=r"\[0, 10\)"):
+        crit(outputs, [dict(one, gt_labels=one["gt_labels"] + 10)])
+    with pytest.raises(ValueError, match=r"box_code \[L, B, Q, 10\]"):
+        crit(
+            {"cls_logits": outputs["cls_logits"], "box_code": outputs["box_code"][:, :, :2]}, [one]
+        )
 
 
 # -- DDP: the normaliser is the mean number of matches over processes ------------------------

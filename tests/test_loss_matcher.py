@@ -22,6 +22,16 @@ def random_problem(q, m, seed, c=10):
     return cls_logits, box_code, gt_labels, gt_code
 
 
+def match_one(matcher, cls_logits, box_code, gt_labels, gt_code):
+    """The matching of one sample: a batch of one."""
+    return matcher(cls_logits[None], box_code[None], [gt_labels], [gt_code])[0]
+
+
+def cost_one(matcher, cls_logits, box_code, gt_labels, gt_code):
+    """The [Q, M] cost of one sample."""
+    return matcher.cost(cls_logits[None], box_code[None], gt_labels[None], gt_code[None])[0]
+
+
 def brute_force_min(cost: np.ndarray) -> float:
     """Minimum total cost of a one-to-one assignment, by enumeration."""
     q, m = cost.shape
@@ -35,8 +45,8 @@ def brute_force_min(cost: np.ndarray) -> float:
 def test_matching_is_optimal_against_brute_force(q, m, seed):
     matcher = HungarianMatcher()
     problem = random_problem(q, m, seed)
-    cost = matcher.cost(*problem).double().numpy()
-    qi, gi = matcher(*problem)
+    cost = cost_one(matcher, *problem).double().numpy()
+    qi, gi = match_one(matcher, *problem)
     assert qi.dtype == gi.dtype == torch.int64
     assert len(qi) == len(gi) == min(q, m)
     assert torch.all(qi[1:] > qi[:-1]), "sorted by query, each query at most once"
@@ -49,8 +59,8 @@ def test_rectangular_7x7_square_and_wide():
     matcher = HungarianMatcher()
     for q, m, seed in [(7, 7, 1), (3, 7, 2), (7, 2, 3), (1, 5, 4), (6, 1, 5)]:
         problem = random_problem(q, m, seed)
-        cost = matcher.cost(*problem).double().numpy()
-        qi, gi = matcher(*problem)
+        cost = cost_one(matcher, *problem).double().numpy()
+        qi, gi = match_one(matcher, *problem)
         assert cost[qi.numpy(), gi.numpy()].sum() == pytest.approx(brute_force_min(cost))
         if q <= m:
             assert qi.tolist() == list(range(q)), "with fewer queries than GT all are used"
@@ -64,7 +74,7 @@ def test_cost_equals_hand_formula():
     box_code = torch.tensor([[1.0] * 10, [0.0] * 10])
     gt_labels = torch.tensor([1, 0])
     gt_code = torch.tensor([[0.5] * 8 + [100.0, 100.0], [2.0] * 10])
-    cost = matcher.cost(cls_logits, box_code, gt_labels, gt_code)
+    cost = cost_one(matcher, cls_logits, box_code, gt_labels, gt_code)
     assert cost.shape == (2, 2)
     for q in range(2):
         for m in range(2):
@@ -77,11 +87,11 @@ def test_cost_equals_hand_formula():
 
 def test_velocity_does_not_enter_the_cost_and_weights_are_configurable():
     problem = list(random_problem(5, 4, 0))
-    base = HungarianMatcher().cost(*problem)
+    base = cost_one(HungarianMatcher(), *problem)
     problem[1] = problem[1].clone()
     problem[1][:, 8:] += 50.0
-    assert torch.allclose(HungarianMatcher().cost(*problem), base)
-    cls_only = HungarianMatcher(bbox_weight=0.0).cost(*problem)
+    assert torch.allclose(cost_one(HungarianMatcher(), *problem), base)
+    cls_only = cost_one(HungarianMatcher(bbox_weight=0.0), *problem)
     assert torch.allclose(cls_only, 2.0 * focal_cost(problem[0], problem[2]))
     cfg = preset("tiny")
     cfg.loss.cls_weight = 1.0
@@ -89,7 +99,7 @@ def test_velocity_does_not_enter_the_cost_and_weights_are_configurable():
     assert m.cls_weight == 1.0 and m.bbox_weight == cfg.loss.bbox_weight
 
 
-def test_match_batch_equals_per_sample_calls():
+def test_batched_matching_equals_per_sample_calls():
     matcher = HungarianMatcher()
     g = torch.Generator().manual_seed(0)
     b, q = 4, 30
@@ -98,10 +108,10 @@ def test_match_batch_equals_per_sample_calls():
     sizes = [5, 0, 30, 41]  # fewer, none, equal and more GT than queries
     labels = [torch.randint(0, 10, (n,), generator=g) for n in sizes]
     codes = [torch.randn(n, 10, generator=g) * 5 for n in sizes]
-    batched = matcher.match_batch(cls_logits, box_code, labels, codes)
+    batched = matcher(cls_logits, box_code, labels, codes)
     assert len(batched) == b
     for i in range(b):
-        qi, gi = matcher(cls_logits[i], box_code[i], labels[i], codes[i])
+        qi, gi = match_one(matcher, cls_logits[i], box_code[i], labels[i], codes[i])
         assert torch.equal(batched[i][0], qi) and torch.equal(batched[i][1], gi)
         assert len(qi) == min(q, sizes[i])
 
@@ -109,18 +119,18 @@ def test_match_batch_equals_per_sample_calls():
 def test_empty_gt_and_empty_predictions():
     matcher = HungarianMatcher()
     cls_logits, box_code, _, _ = random_problem(6, 0, 0)
-    qi, gi = matcher(cls_logits, box_code, torch.zeros(0, dtype=torch.int64), torch.zeros(0, 10))
+    qi, gi = match_one(
+        matcher, cls_logits, box_code, torch.zeros(0, dtype=torch.int64), torch.zeros(0, 10)
+    )
     assert qi.shape == gi.shape == (0,) and qi.dtype == torch.int64
-    assert matcher.cost(
-        cls_logits, box_code, torch.zeros(0, dtype=torch.int64), torch.zeros(0, 10)
+    assert cost_one(
+        matcher, cls_logits, box_code, torch.zeros(0, dtype=torch.int64), torch.zeros(0, 10)
     ).shape == (6, 0)
     _, _, labels, codes = random_problem(0, 3, 0)
-    qi, gi = matcher(torch.zeros(0, 10), torch.zeros(0, 10), labels, codes)
+    qi, gi = match_one(matcher, torch.zeros(0, 10), torch.zeros(0, 10), labels, codes)
     assert qi.shape == gi.shape == (0,)
     # all samples empty in a batch
-    out = matcher.match_batch(
-        torch.zeros(2, 4, 10), torch.zeros(2, 4, 10), [labels[:0]] * 2, [codes[:0]] * 2
-    )
+    out = matcher(torch.zeros(2, 4, 10), torch.zeros(2, 4, 10), [labels[:0]] * 2, [codes[:0]] * 2)
     assert [len(p[0]) for p in out] == [0, 0]
 
 
@@ -131,24 +141,15 @@ def test_duplicate_predictions_only_one_is_matched():
     box_code = gt_code.repeat(3, 1) + torch.tensor([[0.0], [0.01], [5.0]])  # two near copies
     cls_logits = torch.full((3, 10), -4.0)
     cls_logits[:, 0] = 2.0
-    qi, gi = matcher(cls_logits, box_code, gt_labels, gt_code)
+    qi, gi = match_one(matcher, cls_logits, box_code, gt_labels, gt_code)
     assert qi.tolist() == [0] and gi.tolist() == [0]
 
 
-def test_bad_inputs_raise_clear_errors():
+def test_non_finite_predictions_raise_a_clear_error():
+    # (bad GT is refused where it enters the loss: test_loss_criterion)
     matcher = HungarianMatcher()
     cls_logits, box_code, labels, codes = random_problem(4, 3, 0)
-    with pytest.raises(ValueError, match="gt_code"):
-        matcher(cls_logits, box_code, labels, codes[:, :9])
-    with pytest.raises(ValueError, match="gt_labels"):
-        matcher(cls_logits, box_code, labels.float(), codes)
-    with pytest.raises(ValueError, match=r"\[0, 10\)"):
-        matcher(cls_logits, box_code, labels + 10, codes)
-    with pytest.raises(ValueError, match="same Q"):
-        matcher(cls_logits, box_code[:2], labels, codes)
     bad = box_code.clone()
     bad[0, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
-        matcher(cls_logits, bad, labels, codes)
-    with pytest.raises(ValueError, match="2 gt_labels"):
-        matcher.match_batch(cls_logits[None], box_code[None], [labels, labels], [codes, codes])
+        match_one(matcher, cls_logits, bad, labels, codes)

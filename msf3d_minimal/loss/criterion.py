@@ -107,7 +107,13 @@ class SetCriterion(nn.Module):
         for b, t in enumerate(targets):
             if "gt_labels" not in t:
                 raise KeyError(f"SetCriterion: target {b} has no 'gt_labels'")
-            lab = torch.as_tensor(t["gt_labels"], device=device).long()  # (M,)
+            lab = torch.as_tensor(t["gt_labels"], device=device)  # (M,)
+            if lab.dim() != 1 or lab.is_floating_point() or lab.is_complex():
+                raise ValueError(
+                    f"SetCriterion: target {b}: gt_labels must be an integer tensor [M], got "
+                    f"{tuple(lab.shape)} {lab.dtype}"
+                )
+            lab = lab.long()
             if "gt_code" in t:
                 code = torch.as_tensor(t["gt_code"], device=device).float()  # (M, 10)
             elif "gt_boxes" in t:
@@ -126,8 +132,18 @@ class SetCriterion(nn.Module):
                     f"SetCriterion: target {b}: {lab.shape[0]} labels but GT codes of shape "
                     f"{tuple(code.shape)}"
                 )
+            if code.shape[1] != self.code_weights.numel():
+                raise ValueError(
+                    f"SetCriterion: target {b}: gt_code must be [M, {self.code_weights.numel()}]"
+                    f", got {tuple(code.shape)}"
+                )
             if not torch.isfinite(code).all():
                 raise ValueError(f"SetCriterion: target {b}: GT codes contain NaN or inf")
+            if lab.numel() and (lab.min() < 0 or lab.max() >= self.num_classes):
+                raise ValueError(
+                    f"SetCriterion: target {b}: gt_labels must lie in [0, {self.num_classes}),"
+                    f" got [{int(lab.min())}, {int(lab.max())}]"
+                )
             labels.append(lab)
             codes.append(code)
         return labels, codes
@@ -138,7 +154,7 @@ class SetCriterion(nn.Module):
 
         All L x B cost matrices are computed in one batched call."""
         num_layers, b, q, c = cls_logits.shape
-        flat = self.matcher.match_batch(
+        flat = self.matcher(
             cls_logits.detach().reshape(num_layers * b, q, c),
             box_code.detach().reshape(num_layers * b, q, -1),
             labels * num_layers,

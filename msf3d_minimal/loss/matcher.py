@@ -14,6 +14,10 @@ Cost of assigning query q to GT m (weights of the reference code):
 scipy's `linear_sum_assignment` (the reference's choice), on the CPU; costs are computed with
 torch, batched over samples (and decoder layers), on the inputs' device.
 
+One entry point, in DETR's shape: ``matcher(cls_logits [B, Q, C], box_code [B, Q, 10],
+gt_labels, gt_code)`` with per-sample GT lists, returning one (query_idx, gt_idx) pair per
+sample; a single sample is a batch of one.
+
 Departures from the reference: empty ground truth or zero queries return empty index tensors
 (the reference code crashes); the indices come back sorted by query, on the inputs' device;
 non-finite costs raise a clear error instead of scipy's.
@@ -24,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
+from torch import Tensor
 
 from msf3d_minimal.loss.focal import focal_cost_table
 
@@ -72,22 +77,50 @@ class HungarianMatcher:
             f"alpha={self.alpha}, gamma={self.gamma}, box_dims={self.box_dims})"
         )
 
-    # -- cost ------------------------------------------------------------------------------
+    # -- the one entry point ----------------------------------------------------------------
     @torch.no_grad()
-    def cost_batched(
-        self,
-        cls_logits: torch.Tensor,
-        box_code: torch.Tensor,
-        gt_labels: torch.Tensor,
-        gt_code: torch.Tensor,
-    ) -> torch.Tensor:
+    def __call__(self, cls_logits, box_code, gt_labels, gt_code) -> list[tuple[Tensor, Tensor]]:
+        """Match the queries of B samples to their GT boxes.
+
+        Args:
+            cls_logits: [B, Q, C] classification logits.
+            box_code: [B, Q, 10] predicted box codes (cx, cy, log w, log l, cz, log h, sin,
+                cos, vx, vy; centers in metres).
+            gt_labels: list of B int64 tensors [M_b], classes in [0, C).
+            gt_code: list of B tensors [M_b, 10] GT box codes (same encoding).
+        Returns:
+            list of B pairs (query_idx, gt_idx): int64 tensors of length min(Q, M_b), sorted
+            by query, on the inputs' device; query query_idx[k] is assigned to GT gt_idx[k].
+
+        The costs of all samples come from one batched `cost` call (GT padded to the largest
+        M_b); each assignment is solved on its own. The GT are validated where they enter the
+        loss (`SetCriterion.gt_codes`), not here.
+        """
+        b, q, _ = cls_logits.shape
+        assert box_code.shape[:2] == (b, q) and len(gt_labels) == len(gt_code) == b
+        sizes = [int(lab.shape[0]) for lab in gt_labels]
+        dev = cls_logits.device
+        m = max(sizes, default=0)
+        if q == 0 or m == 0:
+            empty = torch.empty(0, dtype=torch.int64, device=dev)
+            return [(empty, empty.clone()) for _ in range(b)]
+        labels = cls_logits.new_zeros((b, m), dtype=torch.int64)  # (B, M), padded
+        codes = box_code.new_zeros((b, m, box_code.shape[-1]))  # (B, M, D), padded
+        for i, n in enumerate(sizes):
+            labels[i, :n] = gt_labels[i].to(dev)
+            codes[i, :n] = gt_code[i].to(device=dev, dtype=box_code.dtype)
+        cost = self.cost(cls_logits, box_code, labels, codes).cpu().double().numpy()  # (B, Q, M)
+        return [self._assign(cost[i, :, :n], dev, i) for i, n in enumerate(sizes)]
+
+    @torch.no_grad()
+    def cost(self, cls_logits, box_code, gt_labels, gt_code) -> Tensor:
         """Cost matrices of B samples whose GT are padded to a common M.
 
         Args:
             cls_logits: [B, Q, C]; box_code: [B, Q, D]; gt_labels: [B, M] int64;
             gt_code: [B, M, D] (D >= box_dims). Padded GT columns give arbitrary costs.
         Returns:
-            [B, Q, M] float cost.
+            [B, Q, M] float cost C[b, q, m].
         """
         table = focal_cost_table(cls_logits, self.alpha, self.gamma, self.eps)  # (B, Q, C)
         # Picking the GT classes' columns as a product with the one-hot labels is exact (one
@@ -100,108 +133,19 @@ class HungarianMatcher:
             box, table, onehot.transpose(1, 2), beta=self.bbox_weight, alpha=self.cls_weight
         )  # (B, Q, M)
 
-    def cost(self, cls_logits, box_code, gt_labels, gt_code) -> torch.Tensor:
-        """The [Q, M] cost matrix of one sample (arguments as in `__call__`)."""
-        self._check(cls_logits, box_code, gt_labels, gt_code)
-        return self.cost_batched(cls_logits[None], box_code[None], gt_labels[None], gt_code[None])[
-            0
-        ]
-
-    # -- assignment ------------------------------------------------------------------------
-    def __call__(self, cls_logits, box_code, gt_labels, gt_code):
-        """Match the queries of one sample to its GT boxes.
-
-        Args:
-            cls_logits: [Q, C] classification logits.
-            box_code: [Q, 10] predicted box codes (cx, cy, log w, log l, cz, log h, sin, cos,
-                vx, vy; centers in metres).
-            gt_labels: [M] int64 GT classes in [0, C).
-            gt_code: [M, 10] GT box codes (same encoding).
-        Returns:
-            (query_idx, gt_idx): int64 tensors of length min(Q, M), sorted by query, on the
-            inputs' device; query query_idx[k] is assigned to GT gt_idx[k].
-        """
-        return self.match_batch(cls_logits[None], box_code[None], [gt_labels], [gt_code])[0]
-
-    def match_batch(self, cls_logits, box_code, gt_labels, gt_code):
-        """Match B samples at once: costs computed batched, assignments solved per sample.
-
-        Args:
-            cls_logits: [B, Q, C]; box_code: [B, Q, 10].
-            gt_labels: list of B int64 tensors [M_b]; gt_code: list of B tensors [M_b, 10].
-        Returns:
-            list of B pairs (query_idx, gt_idx), each equal to ``self(cls_logits[b], ...)``.
-        """
-        if cls_logits.dim() != 3 or box_code.dim() != 3:
-            raise ValueError(
-                "match_batch: need cls_logits [B, Q, C] and box_code [B, Q, 10], got "
-                f"{tuple(cls_logits.shape)} and {tuple(box_code.shape)}"
-            )
-        b, q, _ = cls_logits.shape
-        if len(gt_labels) != b or len(gt_code) != b:
-            raise ValueError(
-                f"match_batch: {b} samples of predictions but {len(gt_labels)} gt_labels and "
-                f"{len(gt_code)} gt_code entries"
-            )
-        for i in range(b):
-            self._check(cls_logits[i], box_code[i], gt_labels[i], gt_code[i], sample=i)
-        sizes = [int(lab.shape[0]) for lab in gt_labels]
-        dev = cls_logits.device
-        m = max(sizes, default=0)
-        if q == 0 or m == 0:
-            empty = torch.empty(0, dtype=torch.int64, device=dev)
-            return [(empty, empty.clone()) for _ in range(b)]
-        # Pad every sample's GT to m columns so that one batched call computes all costs.
-        labels = cls_logits.new_zeros((b, m), dtype=torch.int64)  # (B, M)
-        codes = box_code.new_zeros((b, m, box_code.shape[-1]))  # (B, M, D)
-        for i, n in enumerate(sizes):
-            labels[i, :n] = gt_labels[i].to(dev)
-            codes[i, :n] = gt_code[i].to(device=dev, dtype=box_code.dtype)
-        cost = self.cost_batched(cls_logits, box_code, labels, codes).cpu().double().numpy()
-        return [self._assign(cost[i, :, :n], dev, i) for i, n in enumerate(sizes)]
-
     @staticmethod
     def _assign(cost: np.ndarray, device, sample: int):
         """Solve one [Q, M] assignment; indices sorted by query (scipy returns them so)."""
         empty = torch.empty(0, dtype=torch.int64, device=device)
         if cost.shape[0] == 0 or cost.shape[1] == 0:
             return empty, empty.clone()
-        if not np.isfinite(cost).all():
+        if not np.isfinite(cost).all():  # NaN predictions: a training failure, said clearly
             raise ValueError(
                 f"HungarianMatcher: sample {sample}: the cost matrix has non-finite entries "
-                "(NaN or inf in cls_logits, box_code or gt_code)"
+                "(NaN or inf in cls_logits or box_code)"
             )
         rows, cols = linear_sum_assignment(cost)
         return (
             torch.as_tensor(rows, dtype=torch.int64, device=device),
             torch.as_tensor(cols, dtype=torch.int64, device=device),
         )
-
-    # -- input checks ----------------------------------------------------------------------
-    def _check(self, cls_logits, box_code, gt_labels, gt_code, sample=None):
-        where = "HungarianMatcher" + ("" if sample is None else f" (sample {sample})")
-        if cls_logits.dim() != 2 or box_code.dim() != 2 or box_code.shape[0] != cls_logits.shape[0]:
-            raise ValueError(
-                f"{where}: need cls_logits [Q, C] and box_code [Q, D] with the same Q, got "
-                f"{tuple(cls_logits.shape)} and {tuple(box_code.shape)}"
-            )
-        if box_code.shape[1] < self.box_dims:
-            raise ValueError(
-                f"{where}: box_code has {box_code.shape[1]} dims, the cost uses {self.box_dims}"
-            )
-        if gt_labels.dim() != 1 or gt_labels.dtype not in (torch.int64, torch.int32):
-            raise ValueError(
-                f"{where}: gt_labels must be an integer tensor [M], got "
-                f"{tuple(gt_labels.shape)} {gt_labels.dtype}"
-            )
-        if gt_code.dim() != 2 or gt_code.shape != (gt_labels.shape[0], box_code.shape[1]):
-            raise ValueError(
-                f"{where}: gt_code must be [M={gt_labels.shape[0]}, {box_code.shape[1]}], got "
-                f"{tuple(gt_code.shape)}"
-            )
-        num_classes = cls_logits.shape[1]
-        if gt_labels.numel() and (gt_labels.min() < 0 or gt_labels.max() >= num_classes):
-            raise ValueError(
-                f"{where}: gt_labels must lie in [0, {num_classes}), got "
-                f"[{int(gt_labels.min())}, {int(gt_labels.max())}]"
-            )

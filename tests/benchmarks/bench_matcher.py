@@ -71,20 +71,22 @@ def bench_matching(repeat: int) -> list[tuple[str, float]]:
 
     def per_layer_calls():
         for layer in range(num_layers):
-            matcher(cls_logits[layer, 0], box_code[layer, 0], labels[0], codes[0])
+            matcher(cls_logits[layer, :1], box_code[layer, :1], labels[:1], codes[:1])
 
-    pad_labels = labels[0][None].repeat(num_layers, 1)  # (6, M), as match_batch pads them
+    pad_labels = labels[0][None].repeat(num_layers, 1)  # (6, M), as the matcher pads them
     pad_codes = codes[0][None].repeat(num_layers, 1, 1)  # (6, M, 10)
 
     def batched_cost():
-        matcher.cost_batched(cls_logits[:, 0], box_code[:, 0], pad_labels, pad_codes)
+        matcher.cost(cls_logits[:, 0], box_code[:, 0], pad_labels, pad_codes)
 
     def per_layer_costs():
         for layer in range(num_layers):
-            matcher.cost(cls_logits[layer, 0], box_code[layer, 0], labels[0], codes[0])
+            matcher.cost(cls_logits[layer, :1], box_code[layer, :1], pad_labels[:1], pad_codes[:1])
 
-    costs = [matcher.cost(cls_logits[i, 0], box_code[i, 0], labels[0], codes[0]) for i in range(6)]
-    costs = [c.double().numpy() for c in costs]
+    costs = [
+        c.double().numpy()
+        for c in matcher.cost(cls_logits[:, 0], box_code[:, 0], pad_labels, pad_codes)
+    ]
 
     def assignments_only():
         for c in costs:
