@@ -27,9 +27,9 @@ import sys
 import time
 from pathlib import Path
 
+from msf3d_minimal.cli import add_runtime_options, apply_runtime_options
 from msf3d_minimal.constants import CLASSES
 from msf3d_minimal.errors import InputFileNotFoundError, add_debug_option, run_command
-from msf3d_minimal.cli import add_runtime_options, apply_runtime_options
 from msf3d_minimal.utils import atomic_write_text, check_writable_dir, seed_everything
 
 ROOT = Path(__file__).resolve().parents[1]

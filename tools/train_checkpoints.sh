@@ -3,7 +3,8 @@
 #
 #   bash tools/train_checkpoints.sh RUN_DIR [STAGE ...]
 #
-# STAGE: data | lidar | camera | fusion | fusion2 | export | robust (default: all, in that order). Every stage
+# STAGE: data | lidar | lidar2 | camera | fusion | fusion2 | fusion3 | export | robust (default: all,
+# in that order). Every stage
 # resumes where it stopped (train --resume on the run's latest.pt), so an interrupted run
 # costs only time. RUN_DIR lies outside git (generated data and run folders are never
 # committed). THREADS (default 2) is torch's thread count per training process; the lidar and
@@ -11,18 +12,19 @@
 set -euo pipefail
 RUN=${1:?usage: train_checkpoints.sh RUN_DIR [STAGE ...]}
 shift
-STAGES=${*:-data lidar camera fusion fusion2 export robust}
+STAGES=${*:-data lidar lidar2 camera fusion fusion2 fusion3 export robust}
 THREADS=${THREADS:-2}
 DATA=$RUN/train_data
 VERSION=v1.0-synthetic
 PY=${PYTHON:-python}
 
 # epochs of the 1,440-sample training set per run (chosen from the pilot's learning curves and
-# the 2-core time budget; see data_samples/checkpoints/README.md). fusion2 continues fusion with
-# a second warmup + cosine cycle (--init-from its final.pt, another data order). robust
+# the 2-core time budget; see data_samples/checkpoints/README.md). lidar2, fusion2 and fusion3
+# continue the run before them with a new warmup + cosine cycle (--init-from its final.pt,
+# another data order): the validation NDS was still rising at the end of each cycle. robust
 # fine-tunes the exported tiny_fusion.pt with modality dropout (all cameras or the LiDAR blanked
 # for 30 % of the samples, half each) at half the lr: tiny_fusion_robust.pt.
-declare -A EPOCHS=([lidar]=2 [camera]=1 [fusion]=1 [fusion2]=2 [robust]=1)
+declare -A EPOCHS=([lidar]=2 [lidar2]=4 [camera]=1 [fusion]=1 [fusion2]=2 [fusion3]=3 [robust]=1)
 
 train() {  # train RUN_NAME MODALITY [extra train options]
     local name=$1 mod=$2 out=$RUN/run_$1
@@ -45,17 +47,19 @@ for stage in $STAGES; do
             --scenes 188 --samples-per-scene 8 --seed 1000 --image-size 384 216 --sweeps 2 \
             --val-scenes 8 --overwrite ;;  # (a partial set from a killed run is replaced)
     lidar | camera) train "$stage" "$stage" ;;
+    lidar2) train lidar2 lidar --set train.seed=3 --init-from "$RUN/run_lidar/final.pt" ;;
     fusion) train fusion fusion --init-from "$RUN/run_lidar/final.pt" "$RUN/run_camera/final.pt" ;;
     fusion2) train fusion2 fusion --set train.seed=1 --init-from "$RUN/run_fusion/final.pt" ;;
-    export)  # fusion: the end of fusion2, with both runs' histories chained
-        $PY -m msf3d_minimal export-checkpoint "$RUN/run_fusion2/final.pt" \
+    fusion3) train fusion3 fusion --set train.seed=3 --init-from "$RUN/run_fusion2/final.pt" ;;
+    export)  # the end of each chain, with the chained runs' histories
+        $PY -m msf3d_minimal export-checkpoint "$RUN/run_fusion3/final.pt" \
             --history "$RUN/run_fusion/history.json" "$RUN/run_fusion2/history.json" \
-            --out data_samples/checkpoints/tiny_fusion.pt
-        for mod in camera lidar; do
-            $PY -m msf3d_minimal export-checkpoint "$RUN/run_$mod/final.pt" \
-                --history "$RUN/run_$mod/history.json" \
-                --out "data_samples/checkpoints/tiny_$mod.pt"
-        done ;;
+            "$RUN/run_fusion3/history.json" --out data_samples/checkpoints/tiny_fusion.pt
+        $PY -m msf3d_minimal export-checkpoint "$RUN/run_lidar2/final.pt" \
+            --history "$RUN/run_lidar/history.json" "$RUN/run_lidar2/history.json" \
+            --out data_samples/checkpoints/tiny_lidar.pt
+        $PY -m msf3d_minimal export-checkpoint "$RUN/run_camera/final.pt" \
+            --history "$RUN/run_camera/history.json" --out data_samples/checkpoints/tiny_camera.pt ;;
     robust)
         train robust fusion --set train.seed=2 --set train.lr=1e-4 \
             --set train.modality_dropout=0.3 --init-from data_samples/checkpoints/tiny_fusion.pt
