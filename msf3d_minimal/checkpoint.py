@@ -28,7 +28,7 @@ import torch
 
 from msf3d_minimal.config import Config
 from msf3d_minimal.errors import InputFileNotFoundError, InputValueError
-from msf3d_minimal.utils import atomic_torch_save
+from msf3d_minimal.utils import atomic_torch_save, read_json
 
 CHECKPOINT_FORMAT = "msf3d_minimal.checkpoint/1"
 
@@ -298,8 +298,6 @@ def export_checkpoint(src, out, history=None, meta: dict | None = None) -> dict:
     if isinstance(history, (str, Path, dict)):
         history = [history]
     if history is not None:
-        from msf3d_minimal.eval.io import read_json  # names the file when it is not JSON
-
         history = chain_histories([read_json(h) if not isinstance(h, dict) else h for h in history])
     history = ckpt.get("history") if history is None else history
     slim = {"format": CHECKPOINT_FORMAT, "config": ckpt["config"], "model": model}

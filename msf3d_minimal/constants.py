@@ -76,6 +76,13 @@ ATTRIBUTES = (
 )
 
 # Model range in the LIDAR_TOP frame: x_min, y_min, z_min, x_max, y_max, z_max (metres).
+# Corner signs of a unit box in the devkit's Box.corners() order, (along l, along w, along h):
+# corners 0-3 are the front face (toward the heading), 4-7 the back.
+BOX_CORNER_SIGNS = (
+    (1, 1, 1), (1, -1, 1), (1, -1, -1), (1, 1, -1),
+    (-1, 1, 1), (-1, -1, 1), (-1, -1, -1), (-1, 1, -1),
+)  # fmt: skip
+
 PC_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
 # Decoded boxes whose center lies outside this range are discarded (reference config).
 POST_CENTER_RANGE = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)

@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from msf3d_minimal.constants import BOX_CORNER_SIGNS
+
 # ---------------------------------------------------------------------------------------------
 # Helpers: numpy / torch dispatch
 # ---------------------------------------------------------------------------------------------
@@ -163,20 +165,7 @@ def transform_points(points, T):
 # 3. Boxes: corners, LIDAR_TOP box tensor <-> nuScenes global boxes
 # ---------------------------------------------------------------------------------------------
 
-# Unit-box corner signs in the devkit's Box.corners() order: (along l, along w, along h).
-_CORNER_SIGNS = np.array(
-    [
-        [1, 1, 1],
-        [1, -1, 1],
-        [1, -1, -1],
-        [1, 1, -1],
-        [-1, 1, 1],
-        [-1, -1, 1],
-        [-1, -1, -1],
-        [-1, 1, -1],
-    ],
-    dtype=np.float64,
-)
+_CORNER_SIGNS = np.array(BOX_CORNER_SIGNS, dtype=np.float64)  # (8, 3)
 
 
 def box_corners(boxes):

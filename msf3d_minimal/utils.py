@@ -1,8 +1,11 @@
-"""Small helpers every module uses: seeding and atomic file writes."""
+"""Small helpers every module uses: seeding, atomic file writes and the one JSON reader."""
 
 from __future__ import annotations
 
 import contextlib
+import gc
+import json
+import mmap
 import os
 import random
 import re
@@ -10,6 +13,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from msf3d_minimal.errors import InputFileNotFoundError, InputValueError
 
 
 def seed_everything(seed: int = 0, deterministic: bool = True) -> None:
@@ -120,3 +125,46 @@ def progress(iterable=None, *, total=None, desc: str = "", quiet: bool = False, 
 
     show = not quiet and sys.stderr.isatty()
     return tqdm(iterable, total=total, desc=desc, disable=not show, leave=False, **kwargs)
+
+
+@contextlib.contextmanager
+def no_gc():
+    """Pause Python's cyclic garbage collector while building many small objects (JSON dicts,
+    per-box tuples): they hold no cycles, and the collector's repeated scans of the growing heap
+    would otherwise take more than half of the parsing time of a large submission."""
+    was_on = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_on:
+            gc.enable()
+
+
+def read_json(path: str | Path):
+    """Parse a JSON file, with a clear error naming the file.
+
+    orjson first (about 4x faster than Python's json on a large submission), on the file mapped
+    into memory (no copy of it). orjson refuses the bare NaN / Infinity that Python's json (and
+    so the devkit) writes, e.g. for GT velocities; a file that holds them is parsed again with
+    Python's json, which reads them as float NaN / inf. No other text is accepted by one
+    parser and not the other.
+    """
+    import orjson  # here: only the metric's users pay for the import
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileNotFoundError(f"{path}: file not found")
+    with open(path, "rb") as f, no_gc():
+        if os.fstat(f.fileno()).st_size == 0:
+            raise InputValueError(f"{path}: not valid JSON (the file is empty)")
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data, memoryview(data) as view:
+            try:
+                return orjson.loads(view)
+            except orjson.JSONDecodeError as e:
+                if data[e.pos : e.pos + 3] != b"NaN" and data[e.pos : e.pos + 8] != b"Infinity":
+                    raise InputValueError(f"{path}: not valid JSON ({e})") from None
+            try:
+                return json.loads(data[:])
+            except ValueError as e:  # an error after the first NaN
+                raise InputValueError(f"{path}: not valid JSON ({e})") from e

@@ -38,8 +38,10 @@ def test_package_root_names_load_lazily():
 
 
 def test_read_json_nan_falls_back_to_python_json(tmp_path, monkeypatch):
+    from msf3d_minimal import utils  # the one JSON reader; eval.io.read_json is the same
     from msf3d_minimal.eval import io
 
+    assert io.read_json is utils.read_json
     gt, sub = random_case(3, num_samples=6, pred_nan_velocity=0.0)
     text = json.dumps(gt)
     assert "NaN" in text  # GT velocities
@@ -52,7 +54,7 @@ def test_read_json_nan_falls_back_to_python_json(tmp_path, monkeypatch):
     assert np.isnan(a.boxes.velocity).any()
     # a file without NaN never reaches Python's json (orjson reads it)
     (tmp_path / "sub.json").write_text(json.dumps(sub))
-    monkeypatch.setattr(io, "json", None)
+    monkeypatch.setattr(utils, "json", None)
     assert io.read_json(tmp_path / "sub.json") == sub
     with pytest.raises(AttributeError):  # the NaN file does
         io.read_json(tmp_path / "gt.json")

@@ -14,11 +14,11 @@ synthetic data. Asking for a split whose scenes are not all in the dataset is an
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from msf3d_minimal.data._official_splits import OFFICIAL_SPLIT_RANGES
 from msf3d_minimal.errors import InputKeyError, InputValueError
+from msf3d_minimal.utils import read_json
 
 
 def _expand(ranges) -> list[str]:
@@ -43,9 +43,9 @@ def read_splits_file(path: str | Path) -> dict[str, list[str]]:
     """Read and check a splits.json: a dict of split name -> list of scene-name strings."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputValueError(f"splits file is not valid JSON: {path}: {err}") from err
+        data = read_json(path)
+    except InputValueError as err:  # (its message names the file)
+        raise InputValueError(f"splits file is not valid JSON: {err}") from err
     if not isinstance(data, dict):
         raise InputValueError(f"splits file must map split names to lists of scene names: {path}")
     for name, scenes in data.items():

@@ -14,7 +14,6 @@ follows the devkit exactly.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ import numpy as np
 from msf3d_minimal import geometry
 from msf3d_minimal.constants import CATEGORY_TO_CLASS
 from msf3d_minimal.errors import InputFileNotFoundError, InputKeyError, InputValueError
+from msf3d_minimal.utils import read_json
 
 TABLES = (
     "attribute",
@@ -100,11 +100,9 @@ class NuScenesTables:
         if not path.is_file():
             raise InputFileNotFoundError(f"nuScenes table '{name}' is missing: {path}")
         try:
-            records = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise InputValueError(
-                f"nuScenes table '{name}' is not valid JSON: {path}: {err}"
-            ) from err
+            records = read_json(path)
+        except InputValueError as err:  # (its message names the file)
+            raise InputValueError(f"nuScenes table '{name}' is not valid JSON: {err}") from err
         if not isinstance(records, list):
             raise InputValueError(f"nuScenes table '{name}' must be a JSON list of records: {path}")
         for i, rec in enumerate(records):

@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from msf3d_minimal.constants import CLASS_RANGE, CLASSES, MAX_BOXES_PER_SAMPLE
+from msf3d_minimal.constants import BOX_CORNER_SIGNS, CLASS_RANGE, CLASSES, MAX_BOXES_PER_SAMPLE
 from msf3d_minimal.eval.boxes import BoxSet, GroundTruth
 from msf3d_minimal.eval.io import load_gt, load_submission
 
@@ -91,11 +91,8 @@ def angle_diff(a: np.ndarray, b: np.ndarray, period: np.ndarray) -> np.ndarray:
 def points_in_racks(points: np.ndarray, racks: np.ndarray, size, rotation) -> np.ndarray:
     """points [K, 3] against box k of racks [K, 3] (centers), size [K, 3], rotation [K, 4]
     -> bool [K]: inside, boundaries included (the devkit's points_in_box, corner 0 based)."""
-    w, l, h = size[:, 0], size[:, 1], size[:, 2]
-    sx = np.array([1, 1, 1, 1, -1, -1, -1, -1], dtype=np.float64)
-    sy = np.array([1, -1, -1, 1, 1, -1, -1, 1], dtype=np.float64)
-    sz = np.array([1, 1, -1, -1, 1, 1, -1, -1], dtype=np.float64)
-    local = np.stack([l[:, None] / 2 * sx, w[:, None] / 2 * sy, h[:, None] / 2 * sz], 1)  # (K,3,8)
+    signs = np.asarray(BOX_CORNER_SIGNS, dtype=np.float64).T  # (3, 8): along l, w, h
+    local = signs[None] * (size[:, [1, 0, 2]] / 2)[:, :, None]  # (K, 3, 8)
     corners = rotation_matrices(rotation) @ local + racks[:, :, None]  # (K, 3, 8)
     p1 = corners[:, :, 0]
     axes = [corners[:, :, c] - p1 for c in (4, 1, 3)]  # x, y, z edges from corner 0
