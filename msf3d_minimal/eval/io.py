@@ -32,7 +32,7 @@ import numpy as np
 from msf3d_minimal.constants import ATTRIBUTES, CLASS_INDEX, CLASSES, MAX_BOXES_PER_SAMPLE
 from msf3d_minimal.errors import InputValueError
 from msf3d_minimal.eval.boxes import BoxSet, GroundTruth
-from msf3d_minimal.utils import no_gc, read_json  # noqa: F401 (read_json: part of this module's API)
+from msf3d_minimal.utils import no_gc, read_json
 
 GEOMETRY = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}  # field -> width
 FINITE = ("translation", "size", "rotation")  # velocity may be NaN
