@@ -176,35 +176,69 @@ def _subm_rulebook(x: SparseTensor, ks) -> Rulebook:
 
     Three tricks keep it fast: keys are computed in a grid padded by the kernel radius, so a
     neighbour key is the site key plus one constant per offset and an out-of-grid neighbour
-    lands in the padding, where no site lives (no bounds checks); the queries of one offset
-    are sorted because the sites are visited in key order (cache-friendly `searchsorted`);
-    and only half of the offsets are looked up, since (i, o) pairs offset k exactly when
-    (o, i) pairs the mirrored offset K - 1 - k. The center offset pairs every site with
-    itself.
+    lands in the padding, where no site lives (no bounds checks); neighbours are found in a
+    hash table (`_find`); and only half of the offsets are looked up, since (i, o) pairs
+    offset k exactly when (o, i) pairs the mirrored offset K - 1 - k. The center offset pairs
+    every site with itself.
     """
     dev, V = x.coords.device, x.coords.shape[0]
     D, H, W = x.spatial_shape
     r = [k // 2 for k in ks]
     Dp, Hp, Wp = D + 2 * r[0], H + 2 * r[1], W + 2 * r[2]
     c = x.coords.long()
-    keys = ((c[:, 0] * Dp + c[:, 1] + r[0]) * Hp + c[:, 2] + r[1]) * Wp + c[:, 3] + r[2]
+    keys = ((c[:, 0] * Dp + c[:, 1] + r[0]) * Hp + c[:, 2] + r[1]) * Wp + c[:, 3] + r[2]  # (V,)
     if x.batch_size * Dp * Hp * Wp < 2**31 - 1:
-        keys = keys.int()  # int32 search is faster
-    sorted_keys, perm = torch.sort(keys)  # the "hash table"; sites in key order
+        keys = keys.int()  # int32 arithmetic and compares are faster
     offs = _offsets(ks, dev) - torch.tensor(r, device=dev)  # (K, 3) dz, dy, dx
     K = offs.shape[0]
     half = K // 2  # offsets before the center; the rest are their mirrors
     delta = (offs[:half, 0] * Hp + offs[:half, 1]) * Wp + offs[:half, 2]  # (half,)
-    queries = sorted_keys[None, :] + delta[:, None].to(keys.dtype)  # (half, V), rows sorted
-    pos = torch.searchsorted(sorted_keys, queries).clamp(max=max(V - 1, 0))  # (half, V)
-    found = sorted_keys[pos] == queries if V else torch.zeros_like(queries, dtype=torch.bool)
-    k_idx, j = found.nonzero(as_tuple=True)  # sorted by k
-    in_rows, out_rows = perm[pos[k_idx, j]], perm[j]  # offset k: out site perm[j] reads in_rows
+    rows, found = _find(keys, keys[None, :] + delta[:, None])  # (half, V) each
+    k_idx, out_rows = found.nonzero(as_tuple=True)  # sorted by k
+    in_rows = rows[k_idx, out_rows].long()  # offset k: out site out_rows reads in_rows
     counts = torch.bincount(k_idx, minlength=half).tolist()
     ins, outs = in_rows.split(counts), out_rows.split(counts)
     center = torch.arange(V, device=dev)
     pairs = list(zip(ins, outs)) + [(center, center)] + list(zip(outs, ins))[::-1]
     return Rulebook(ks, (1, 1, 1), tuple(r), True, V, pairs, x.coords, x.spatial_shape)
+
+
+def _gather(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``t[index]`` for a 1-D ``t``, by index_select: about 3x faster on CPU."""
+    return t.index_select(0, index.reshape(-1)).view(index.shape)
+
+
+def _find(keys: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows of the unique integer ``keys`` [V] that equal ``queries`` [...]: (rows, found),
+    both shaped like ``queries``; ``rows`` is meaningful only where ``found``.
+
+    A hash table of about 64 slots per key, indexed by a key's low bits, holds in each slot the
+    row of one key there (the last). A query reads its slot, and is found when that row's key
+    equals it. A key that lost its slot to another can only be found that way by luck, so the
+    queries whose slot is shared are looked up again among the few lost keys (sorted).
+    """
+    V, dev = keys.numel(), keys.device
+    if V == 0:
+        return torch.zeros_like(queries), torch.zeros_like(queries, dtype=torch.bool)
+    mask = (1 << max(16, (64 * V).bit_length())) - 1  # slots - 1 (a power of two - 1)
+    slot = keys & mask
+    row = torch.arange(V, dtype=torch.int32, device=dev)
+    table = torch.full((mask + 1,), -1, dtype=torch.int32, device=dev)
+    table.scatter_reduce_(0, slot.long(), row, "amax")  # (slots,) the last row in each slot, or -1
+    rows = _gather(table, queries & mask).clamp_(min=0)
+    found = _gather(keys, rows) == queries  # (an empty slot's 0 is row 0, whose key is elsewhere)
+    lost = _gather(table, slot) != row  # (V,) keys whose slot holds another row
+    if lost.any():
+        shared = torch.zeros(V, dtype=torch.bool, device=dev)
+        shared[_gather(table, slot[lost]).long()] = True  # rows that hold a shared slot
+        again = (~found & _gather(shared, rows)).nonzero(as_tuple=True)
+        lost_keys, order = torch.sort(keys[lost])
+        pos = torch.searchsorted(lost_keys, queries[again]).clamp_(max=lost_keys.numel() - 1)
+        ok = lost_keys[pos] == queries[again]
+        lost_rows = row[lost][order[pos]]
+        rows[again] = torch.where(ok, lost_rows, rows[again])
+        found[again] = ok
+    return rows, found
 
 
 class _RulebookConv(torch.autograd.Function):

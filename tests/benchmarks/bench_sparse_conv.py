@@ -2,7 +2,7 @@
 
 1. ~30k active voxels of a 10-sweep cloud on the voxel configs' 41 x 1024 x 1024 grid,
    16 -> 16 channels, 3x3x3: ours vs spconv's SubMConv3d, both forward + backward (goal:
-   ours <= 4x spconv); the rulebook build is also timed alone.
+   ours <= 1x spconv); the rulebook build is also timed alone.
 2. The same cloud on a small 41 x 128 x 128 grid: ours vs a dense conv3d over the whole grid
    (the full 41 x 1024 x 1024 grid is never densified: 16 channels would take 2.7 GB).
 
@@ -78,7 +78,7 @@ def main() -> None:
         t_ref, ratio = float("nan"), "n/a (spconv missing)"
     name = f"41x1024x1024, {len(big)} active"
     rows.append(
-        (name, "ours fwd+bwd (with rulebook)", t_ours, "spconv fwd+bwd", t_ref, ratio, "<= 4x")
+        (name, "ours fwd+bwd (with rulebook)", t_ours, "spconv fwd+bwd", t_ref, ratio, "<= 1x")
     )
     rows.append((name, "ours rulebook only", t_rb, "", float("nan"), "", ""))
     rows.append((name, "ours fwd+bwd (cached rulebook)", t_cached, "", float("nan"), "", ""))
