@@ -36,8 +36,8 @@ class BoxSet:
     def __len__(self) -> int:
         return len(self.label)
 
-    def take(self, mask_or_index: np.ndarray) -> BoxSet:
-        """The subset of rows selected by a bool mask or index array (same samples)."""
+    def take(self, mask_or_index: np.ndarray | slice) -> BoxSet:
+        """The subset of rows selected by a bool mask, index array or slice (same samples)."""
         m = mask_or_index
         return BoxSet(
             self.tokens, self.sample[m], self.translation[m], self.size[m], self.rotation[m],

@@ -7,9 +7,11 @@ come in the file's order (official split) or the split's order (custom split), a
 indexes the GT's token list. That order is the official tool's order (it decides score ties),
 so it is kept exactly.
 
-Every list of boxes is read by one fast path (all boxes at once: one C-level pass over the
-dicts, numpy for the numbers and checks); only when that fails are the boxes checked one by
-one, to name the first bad box (`_read`). A 72 MB submission is read in well under a second.
+A file is read in up to three tries, each only when the one before fails: (1) decoded against
+the file's types (`schema`: one C struct per box, fields already of the right types), the
+numbers then copied column by column; (2) parsed as plain JSON, every box at once (C-level
+passes over the dicts, numpy for the numbers and checks); (3) the boxes checked one by one, to
+name the first bad box (`_read`). A 72 MB submission is read in about 0.3 s by (1).
 
 Departures from the official loader (nuscenes-devkit 1.2.0), all stricter, never different
 numbers on valid input: a missing ``detection_score`` is an error (the devkit defaults the
@@ -31,6 +33,7 @@ import numpy as np
 
 from msf3d_minimal.constants import ATTRIBUTES, CLASS_INDEX, CLASSES, MAX_BOXES_PER_SAMPLE
 from msf3d_minimal.errors import InputValueError
+from msf3d_minimal.eval import schema
 from msf3d_minimal.eval.boxes import BoxSet, GroundTruth
 from msf3d_minimal.utils import no_gc, read_json
 
@@ -71,26 +74,28 @@ def dumps(obj) -> str:
 # ----------------------------------------------------------------------------- boxes
 def _read(fast, items: list, check_item, where: str):
     """``fast()``: every item at once, returning None (or raising) on any problem; only then
-    ``check_item(i, item)`` on each item in turn, which raises naming the first bad one."""
+    ``check_item(i, item)`` on each item in turn, which raises naming the first bad one
+    (``check_item`` None: return None)."""
     try:
         out = fast()
-    except (KeyError, TypeError, ValueError, IndexError):
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError):
         out = None
-    if out is not None:
+    if out is not None or check_item is None:
         return out
     for i, item in enumerate(items):
         check_item(i, item)
     raise InputValueError(f"{where}: the boxes could not be read")  # (every box passed alone)
 
 
-def _stack(columns: list, widths, n: int) -> list | None:
-    """float64 [n, width] arrays from per-box lists of numbers; None if a width differs."""
-    out = []
-    for col, w in zip(columns, widths):
-        if n and set(map(len, col)) != {w}:
-            return None
-        out.append(np.fromiter(chain.from_iterable(col), np.float64, count=w * n).reshape(n, w))
-    return out
+def _stack(items: list, get, widths: dict, typed: bool = False) -> list | None:
+    """float64 [n, width] arrays of the fields ``widths`` (name -> width) of ``items``, read by
+    ``get(name, ...)``; None if a list's length differs (typed: the decoder has checked them)."""
+    n, total = len(items), sum(widths.values())
+    if n and not typed and any(set(map(len, map(get(k), items))) != {w} for k, w in widths.items()):
+        return None
+    lists = chain.from_iterable(map(get(*widths), items))  # every field of item 0, of item 1, ...
+    flat = np.fromiter(chain.from_iterable(lists), np.float64, count=n * total).reshape(n, total)
+    return [np.ascontiguousarray(a) for a in np.split(flat, np.cumsum([*widths.values()])[:-1], 1)]
 
 
 def _check_fields(at: str, b, keys) -> None:
@@ -114,6 +119,8 @@ def _check_fields(at: str, b, keys) -> None:
             a = np.asarray(v, dtype=np.int64 if key == "num_pts" else np.float64)
         except (TypeError, ValueError):
             raise InputValueError(f"{at} field '{key}' is not numeric: {v!r}") from None
+        except OverflowError:
+            raise InputValueError(f"{at} field '{key}' is out of range: {v!r}") from None
         if a.shape != ((width,) if width else ()):
             raise InputValueError(f"{at} field '{key}' must be {width or 'one'} number(s): {v!r}")
         if (key in FINITE or key == "detection_score") and not np.isfinite(a).all():
@@ -122,12 +129,16 @@ def _check_fields(at: str, b, keys) -> None:
             raise InputValueError(f"{at} has size <= 0 ({v!r})")
 
 
-def boxes_from_results(results: dict, tokens: list, where: str, is_gt: bool = False) -> BoxSet:
+def boxes_from_results(
+    results: dict, tokens: list, where: str, is_gt: bool = False, typed: bool = False
+) -> BoxSet | None:
     """Validate the boxes of ``results[token]`` for ``tokens`` (in that order) into a BoxSet.
 
     where: a name for error messages (the file). GT boxes need ``num_pts`` and
     ``attribute_name``; predictions need ``detection_score`` and ``attribute_name`` and may carry
-    ``num_pts`` (the devkit reads it; default -1).
+    ``num_pts`` (the devkit reads it; default -1). typed: the boxes are `schema.Prediction`s
+    (fields of the right types already); then a bad value gives None instead of an error, and
+    the caller reads the file again as dicts to name the bad box.
     """
     lists = [results[t] for t in tokens]
     for tok, lst in zip(tokens, lists):
@@ -149,27 +160,31 @@ def boxes_from_results(results: dict, tokens: list, where: str, is_gt: bool = Fa
             _check_fields(at, b, ("num_pts",))
 
     with no_gc():
-        return _read(lambda: _fast_boxes(boxes, tokens, counts, sample, keys), boxes, check_box, where)  # fmt: skip
+        fast = lambda: _fast_boxes(boxes, tokens, counts, sample, keys, typed)  # noqa: E731
+        return _read(fast, boxes, None if typed else check_box, where)
 
 
-def _fast_boxes(boxes, tokens, counts, sample, keys) -> BoxSet | None:
+def _fast_boxes(boxes, tokens, counts, sample, keys, typed=False) -> BoxSet | None:
     """The fast path of `boxes_from_results` (None: some box is bad)."""
     n, is_gt = len(boxes), keys[-1] == "num_pts"
-    cols = list(zip(*map(operator.itemgetter(*keys), boxes))) if n else [()] * len(keys)
-    stoks, tr, sz, rot, vel, names, attrs, last = cols
-    if not all(map(operator.eq, stoks, chain.from_iterable(map(repeat, tokens, counts.tolist())))):
+    get = operator.attrgetter if typed else operator.itemgetter
+    column = lambda key: map(get(key), boxes)  # noqa: E731
+    owners = chain.from_iterable(map(repeat, tokens, counts.tolist()))
+    if not all(map(operator.eq, column("sample_token"), owners)):
         return None
-    geometry = _stack([tr, sz, rot, vel], GEOMETRY.values(), n)
+    geometry = _stack(boxes, get, GEOMETRY, typed)
     if geometry is None or not all(np.isfinite(a).all() for a in geometry[:3]):
         return None
     translation, size, rotation, velocity = geometry
-    label = np.fromiter(map(CLASS_INDEX.__getitem__, names), np.int64, count=n)
-    attr = np.fromiter(map(ATTR_INDEX.__getitem__, attrs), np.int64, count=n)
-    values = np.array(last, dtype=np.int64 if is_gt else np.float64)
+    label = np.fromiter(map(CLASS_INDEX.__getitem__, column("detection_name")), np.int64, count=n)
+    attr = np.fromiter(map(ATTR_INDEX.__getitem__, column("attribute_name")), np.int64, count=n)
+    values = np.array(list(column(keys[-1])), dtype=np.int64 if is_gt else np.float64)
     if values.shape != (n,) or not (size > 0).all() or not np.isfinite(values).all():
         return None
     score, num_pts = (np.full(n, -1.0), values) if is_gt else (values, np.full(n, -1, np.int64))
-    if not is_gt and n and max(map(len, boxes)) > len(keys):  # some predictions carry num_pts
+    if typed and not is_gt:  # (a Prediction always has num_pts, -1 when the file has none)
+        num_pts = np.fromiter(column("num_pts"), np.int64, count=n)
+    elif not is_gt and n and max(map(len, boxes)) > len(keys):  # some predictions carry num_pts
         idx = [i for i, b in enumerate(boxes) if "num_pts" in b]
         num_pts[idx] = np.array([boxes[i]["num_pts"] for i in idx], dtype=np.int64)
     return BoxSet(list(tokens), sample, translation, size, rotation, velocity, label, score,
@@ -183,13 +198,9 @@ def _racks(samples: dict, tokens: list, where: str) -> BoxSet:
         if not isinstance(racks, list):
             raise InputValueError(f"{where}: samples[{t!r}]['bike_racks'] must be a list")
     racks = list(chain.from_iterable(lists))
-    k, keys = len(racks), ("translation", "size", "rotation")
-
-    def fast():
-        cols = list(zip(*map(operator.itemgetter(*keys), racks))) if k else [()] * 3
-        return _stack(cols, (3, 3, 4), k)
-
-    check = lambda i, r: _check_fields(f"{where} bike_racks: rack {i}", r, keys)  # noqa: E731
+    k, widths = len(racks), {"translation": 3, "size": 3, "rotation": 4}
+    fast = lambda: _stack(racks, operator.itemgetter, widths)  # noqa: E731
+    check = lambda i, r: _check_fields(f"{where} bike_racks: rack {i}", r, widths)  # noqa: E731
     tr, sz, rot = _read(fast, racks, check, where)
     counts = np.fromiter(map(len, lists), np.int64, count=len(lists))
     sample = np.repeat(np.arange(len(tokens), dtype=np.int64), counts)
@@ -210,10 +221,19 @@ def load_gt(gt: dict | str | Path) -> GroundTruth:
     """Validate a GT.json (path or loaded dict) into a GroundTruth.
 
     Every sample of ``results`` needs an entry in ``samples`` with ``ego_translation`` [3] and
-    ``bike_racks`` (list of {translation, size, rotation}).
+    ``bike_racks`` (list of {translation, size, rotation}). A file is read as `load_submission`
+    reads one (typed first).
     """
-    where = str(gt) if isinstance(gt, (str, Path)) else "GT"
-    data = read_json(gt) if isinstance(gt, (str, Path)) else gt
+    with no_gc():
+        if isinstance(gt, (str, Path)):
+            typed = schema.decode(gt, schema.GTFile)
+            out = None if typed is None else _load_gt(typed, str(gt), typed=True)
+            del typed  # (freed before the collector runs again)
+            return out if out is not None else _load_gt(read_json(gt), str(gt))
+        return _load_gt(gt, "GT")
+
+
+def _load_gt(data, where: str, typed: bool = False) -> GroundTruth | None:
     _need(data, ("meta", "results", "samples"), where)
     results, samples = data["results"], data["samples"]
     for key in ("results", "samples"):
@@ -227,7 +247,9 @@ def load_gt(gt: dict | str | Path) -> GroundTruth:
         raise InputValueError(
             f"{where}: samples section misses token {missing[0]} (and {len(missing) - 1} more)"
         )
-    boxes = boxes_from_results(results, tokens, where, is_gt=True)
+    boxes = boxes_from_results(results, tokens, where, is_gt=True, typed=typed)
+    if boxes is None:  # (typed only)
+        return None
     try:
         ego = np.asarray([samples[t]["ego_translation"] for t in tokens], dtype=np.float64)
     except KeyError as e:
@@ -271,14 +293,22 @@ def load_submission(results: dict | str | Path, gt: GroundTruth) -> tuple[BoxSet
     submission's sample set must equal the GT's, boxes are kept in the file's sample order.
     Custom split: samples are taken in the GT's order, extra tokens ignored, a missing one is an
     error (as the devkit's load_prediction_of_sample_tokens).
+
+    A file is first decoded against its types (`schema`); one they do not describe, or with a
+    bad value, is read again as plain JSON, whose checks name the problem.
     """
     with no_gc():  # also while the parsed file is freed: the collector would scan all of it
-        return _load_submission(results, gt)
+        if isinstance(results, (str, Path)):
+            typed = schema.decode(results, schema.Submission)
+            out = None if typed is None else _load_submission(typed, str(results), gt, typed=True)
+            del typed  # freed here, before the collector runs again (it would scan it all)
+            if out is not None:
+                return out
+            return _load_submission(read_json(results), str(results), gt)
+        return _load_submission(results, "submission", gt)
 
 
-def _load_submission(results, gt: GroundTruth) -> tuple[BoxSet, dict]:
-    where = str(results) if isinstance(results, (str, Path)) else "submission"
-    data = read_json(results) if isinstance(results, (str, Path)) else results
+def _load_submission(data, where: str, gt: GroundTruth, typed: bool = False):
     _need(data, ("results", "meta"), where)
     res = data["results"]
     if not isinstance(data["meta"], dict):  # (meta: null used to surface as a TypeError)
@@ -286,7 +316,9 @@ def _load_submission(results, gt: GroundTruth) -> tuple[BoxSet, dict]:
     if not isinstance(res, dict):
         raise InputValueError(f"{where}: 'results' must be an object {{sample_token: [boxes]}}")
     tokens = _sample_tokens(res, gt, where)
-    boxes = boxes_from_results(res, tokens, where)
+    boxes = boxes_from_results(res, tokens, where, typed=typed)
+    if boxes is None:  # (typed only)
+        return None
     # rows stay in the submission's order; sample indices point into the GT's token list
     gt_index = {t: i for i, t in enumerate(gt.tokens)}
     remap = np.array([gt_index[t] for t in tokens], dtype=np.int64)

@@ -289,11 +289,18 @@ def calc_tp(c: dict, key: str) -> float:
 
 
 # ----------------------------------------------------------------------------- evaluation
+def by_label(boxes: BoxSet) -> list[BoxSet]:
+    """The boxes of each class, in CLASSES order, each in the boxes' order: one stable sort
+    and slices (views), not one masked copy of every column per class."""
+    b = boxes.take(np.argsort(boxes.label, kind="stable"))
+    edges = np.searchsorted(b.label, np.arange(len(CLASSES) + 1))
+    return [b.take(slice(lo, hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+
+
 def compute_curves(pred: BoxSet, gt: BoxSet) -> dict:
     """Curves {(class name, th): curve dict} for filtered predictions and GT."""
     curves = {}
-    for c in range(len(CLASSES)):
-        pc, gc = pred.take(pred.label == c), gt.take(gt.label == c)
+    for c, (pc, gc) in enumerate(zip(by_label(pred), by_label(gt))):
         order, gt_of = match_class(pc, gc)
         for t, th in enumerate(DIST_THS):
             curves[(CLASSES[c], th)] = curve(pc, gc, c, order, gt_of[t])

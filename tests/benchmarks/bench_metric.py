@@ -7,8 +7,8 @@ validating, filtering, matching, curves, summary), the devkit in its own venv
 (tests/devkit_eval_gtjson.py, timed inside that process over the same steps).
 
 Two ratios: from the files (both sides include parsing the JSON: the devkit with Python's json,
-ours with orjson, Python's json only for the GT file with its NaN velocities; the "json.load"
-column is a plain json.load of the two files), and in memory (parsed JSON -> metrics, the
+ours with a typed msgspec decode, `msf3d_minimal.eval.schema`; the "json.load" column is a
+plain json.load of the two files), and in memory (parsed JSON -> metrics, the
 metric's own work: ours calls evaluate on the dicts; the devkit's time minus a json.load of the
 same files in its process). The whole command line, process start to files written, is timed by
 bench_eval_cli.py. Predictions carry no NaN velocity (a

@@ -1,7 +1,7 @@
 """Benchmark: `msf3d_minimal.ops.voxelize` vs spconv's `PointToVoxel` on a 10-sweep cloud.
 
 Prints a markdown table of median times and the ratio ours / spconv measured in the same run
-(goal: <= 3x), for the paper's pillar (0.2 m) and voxel (0.1 m) settings. One thread for both
+(goal: <= 1x), for the paper's pillar (0.2 m) and voxel (0.1 m) settings. One thread for both
 (spconv's CPU voxelizer is single-threaded). Timings on a shared machine are noisy; the ratio
 is the number to read.
 
@@ -69,7 +69,7 @@ def main() -> None:
         n_vox = len(voxelize(pts, vs, PC_RANGE, mp, mv)[1])
         ours = median_ms(lambda vs=vs, mp=mp, mv=mv: voxelize(pts, vs, PC_RANGE, mp, mv), reps)
         if PointToVoxel is None:
-            print(f"| {name} | {n_vox} | {ours:.1f} | n/a (spconv missing) | n/a | <= 3x |")
+            print(f"| {name} | {n_vox} | {ours:.1f} | n/a (spconv missing) | n/a | <= 1x |")
             continue
         gen = PointToVoxel(
             vsize_xyz=list(vs),
@@ -79,7 +79,7 @@ def main() -> None:
             max_num_points_per_voxel=mp,
         )
         ref = median_ms(lambda gen=gen: gen(pts), reps)
-        print(f"| {name} | {n_vox} | {ours:.1f} | {ref:.1f} | {ours / ref:.2f}x | <= 3x |")
+        print(f"| {name} | {n_vox} | {ours:.1f} | {ref:.1f} | {ours / ref:.2f}x | <= 1x |")
 
 
 if __name__ == "__main__":
