@@ -157,6 +157,16 @@ def test_huge_grid_uses_int64_keys_against_oracle():
         check_equal(voxelize(pts, vs, PC_RANGE, mp, mv), oracle(pts.numpy(), vs, PC_RANGE, mp, mv))
 
 
+@pytest.mark.parametrize("n", [1, 2, 500])
+def test_input_points_are_never_modified(n):
+    # (a (1, 3) slice transposed is already "contiguous": a copy must still be made)
+    points = torch.rand(n, 4, generator=torch.Generator().manual_seed(n)) * 4 - 2
+    before = points.clone()
+    voxels, coords, num = voxelize(points, (1.0, 1.0, 1.0), (-2, -2, -2, 2, 2, 2), 3, 100)
+    assert torch.equal(points, before) and int(num.sum()) >= 1
+    assert coords.is_contiguous() and voxels.is_contiguous()
+
+
 def test_float64_points_keep_their_dtype():
     pts = realistic_cloud(2000, seed=5)
     vs, mp, _ = SETTINGS["pillar"]

@@ -12,13 +12,12 @@ hard voxelization):
 
 How it is vectorised: one stable sort of the points by their linear cell key groups the points
 of each voxel together in input order (step 3 is the rank inside a group); the first point of
-each group (its smallest index, thanks to the stable sort) gives the voxel order of step 2:
-the group's start and size are written at that input row of two input-length tables, and the
-rows that got an entry, read in row order, are the voxels in first-point order. The kept
-points are then gathered voxel by voxel (``repeat_interleave`` over the kept counts), so the
-work after the sort touches each group once and only the K <= P points that survive the caps.
-spconv does the same with a hash table and a serial loop in C++; the sort gives the same
-numbering. The float32 cell rule and every output are exactly spconv's; only the route differs.
+each group (its smallest index, thanks to the stable sort) gives the voxel order of step 2, by
+a second, small sort of the groups by that first row. Every input row then gets the flat slot
+(voxel * max_points + rank) its point goes to, or one spare slot for the points dropped, and
+one copy in input order moves all points at once. spconv does the same with a hash table and
+a serial loop in C++; the sorts give the same numbering. The float32 cell rule and every output
+are exactly spconv's; only the route differs.
 """
 
 from __future__ import annotations
@@ -96,11 +95,13 @@ def voxelize(
     outside_key = nx * ny * nz  # one past the last cell: outside points sort last
 
     # 1. cell per point in float32 (the reference rule), then one linear key per point
-    cell = (points[:, :3].float() - lo).div_(vs).floor_()  # (P, 3) x, y, z, float
-    x, y, z = cell.unbind(1)  # (P,) each; one comparison per bound, no (P, 3) mask to reduce
+    #    (axis-major (3, P): each axis contiguous, so every pass below is a plain one)
+    xyz = points[:, :3].t().to(torch.float32, memory_format=torch.contiguous_format, copy=True)
+    cell = xyz.sub_(lo[:, None]).div_(vs[:, None]).floor_()  # (3, P) x, y, z, float; a copy
+    x, y, z = cell
     outside = (x < 0) | (x >= nx) | (y < 0) | (y >= ny) | (z < 0) | (z >= nz)  # (P,)
-    cell = cell.to(key_dtype)  # (P, 3); rows of outside points are garbage, never read
-    key = (cell[:, 2] * ny + cell[:, 1]) * nx + cell[:, 0]  # (P,) z-major linear key
+    cell = cell.to(key_dtype)  # (3, P); columns of outside points are garbage, never read
+    key = (cell[2] * ny + cell[1]).mul_(nx).add_(cell[0])  # (P,) z-major linear key
     key.masked_fill_(outside, outside_key)
 
     # 2. group points by cell; the stable sort keeps input order inside a group, so a group's
@@ -112,32 +113,30 @@ def voxelize(
     torch.ne(key_sorted[1:], key_sorted[:-1], out=new_group[1:])
     group_start = new_group.nonzero()[:, 0]  # (G,) sorted position of each group's first point
     group_size = torch.diff(group_start, append=group_start.new_tensor([n_in]))  # (G,)
-    first_row = order[group_start]  # (G,) input row of each group's first point
+    first_row = order.index_select(0, group_start)  # (G,) input row of each group's first point
 
-    # 3. voxels numbered by their first point: write each group's start and size at the
-    #    group's first input row of two input-length tables; the rows that got an entry, read
-    #    in row order, are the voxels in the order of their first point (no second sort)
-    start_at_row = torch.full((P,), -1, dtype=torch.int64, device=device)  # (P,) -1: no group
-    start_at_row.index_copy_(0, first_row, group_start)
-    size_at_row = torch.empty(P, dtype=torch.int64, device=device)  # read at first rows only
-    size_at_row.index_copy_(0, first_row, group_size)
-    voxel_row = (start_at_row >= 0).nonzero()[:max_voxels, 0]  # (V,) first input row, rising
-    start = start_at_row[voxel_row]  # (V,) sorted position of each voxel's first point
-    num_points = size_at_row[voxel_row].clamp_(max=max_points)  # (V,) points kept per voxel
-    coords = cell.index_select(0, voxel_row).flip(1).int()  # (V, 3) z, y, x
+    # 3. voxels numbered by their first point: the groups sorted by their first input row
+    first_row, group = torch.sort(first_row)  # (G,) rising first rows and their groups
+    voxel_row, group = first_row[:max_voxels], group[:max_voxels]  # (V,) each
+    start = group_start.index_select(0, group)  # (V,) sorted position of its first point
+    num_points = group_size.index_select(0, group).clamp_(max=max_points)  # (V,) points kept
+    coords = cell.index_select(1, voxel_row).flip(0).t().int().contiguous()  # (V, 3) z, y, x
 
-    # 4. copy the kept points into their slots: the k-th kept point overall is point r of
-    #    voxel v, taken from sorted position start[v] + r and put in flat slot
-    #    v * max_points + r (r = k - first_kept[v]); empty slots stay zero
+    # 4. the slot of every kept point: the k-th kept point overall is point r of voxel v, at
+    #    sorted position start[v] + r, and goes to flat slot v * max_points + r
+    #    (r = k - first_kept[v]); every other point goes to one spare slot past the end
     num_voxels, kept = len(voxel_row), int(num_points.sum())
     first_kept = torch.cumsum(num_points, 0) - num_points  # (V,) index k of each voxel's point 0
     rank = torch.arange(kept, device=device)  # (K,) turned into r by subtracting first_kept
-    src = order[torch.repeat_interleave(start - first_kept, num_points, output_size=kept) + rank]
-    slot = torch.repeat_interleave(
-        torch.arange(num_voxels, device=device) * max_points - first_kept,
-        num_points,
-        output_size=kept,
-    ).add_(rank)  # (K,) flat slot in (V * max_points)
-    voxels = points.new_zeros(num_voxels * max_points, C)
-    voxels.index_copy_(0, slot, points.index_select(0, src))
-    return voxels.view(num_voxels, max_points, C), coords, num_points.int()
+    per_kept = lambda v: torch.repeat_interleave(v, num_points, output_size=kept)  # noqa: E731
+    src = order.index_select(0, per_kept(start - first_kept) + rank)  # (K,) input row
+    slot = per_kept(torch.arange(num_voxels, device=device) * max_points - first_kept) + rank
+    spare = num_voxels * max_points
+    slot_of_row = torch.full((P,), spare, dtype=torch.int64, device=device)  # (P,)
+    slot_of_row.index_copy_(0, src, slot)
+
+    # 5. one copy in input order (sequential reads: faster than gathering the kept rows);
+    #    the spare slot takes every dropped point and is cut off, empty slots stay zero
+    voxels = points.new_zeros(spare + 1, C)
+    voxels.index_copy_(0, slot_of_row, points)
+    return voxels[:spare].view(num_voxels, max_points, C), coords, num_points.int()
