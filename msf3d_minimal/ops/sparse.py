@@ -156,17 +156,19 @@ def build_rulebook(x: SparseTensor, kernel_size, stride, padding, subm: bool) ->
     for a in range(3):
         num = coords[None, :, 1 + a] + pd[a] - torch.arange(ks[a], device=dev)[:, None]  # (k_a, V)
         o_a = torch.div(num, st[a], rounding_mode="floor")
-        axis_o.append(o_a)
-        axis_ok.append((num % st[a] == 0) & (o_a >= 0) & (o_a < out_shape[a]))
+        axis_o.append(o_a.view(-1))  # (k_a * V,) flat, read by index_select below
+        axis_ok.append((o_a * st[a] == num) & (o_a >= 0) & (o_a < out_shape[a]))
     ok = axis_ok[0][:, None, None] & axis_ok[1][None, :, None] & axis_ok[2][None, None]
     kd, kh, kw, in_rows = ok.nonzero(as_tuple=True)  # (N_pairs,) sorted by offset
     k_idx = (kd * ks[1] + kh) * ks[2] + kw  # row-major offset index, like the weight
-    o = torch.stack([axis_o[0][kd, in_rows], axis_o[1][kh, in_rows], axis_o[2][kw, in_rows]], 1)
-    cand = torch.cat([coords[in_rows, :1], o], 1)  # (N_pairs, 4) b, z, y, x
-    out_keys, out_rows = torch.unique(_keys(cand, out_shape), return_inverse=True)
+    at = lambda axis, k: axis_o[axis].index_select(0, k * V + in_rows)  # noqa: E731 (o of a pair)
+    cand = torch.stack([coords[:, 0].index_select(0, in_rows), at(0, kd), at(1, kh), at(2, kw)], 1)
+    out_keys, out_rows = torch.unique(
+        _keys(cand, out_shape), return_inverse=True
+    )  # cand: b, z, y, x
     first = torch.full((out_keys.numel(),), cand.shape[0], dtype=torch.long, device=dev)
     first.scatter_reduce_(0, out_rows, torch.arange(cand.shape[0], device=dev), "amin")
-    out_coords = cand[first].int()  # (V_out, 4), ordered by key
+    out_coords = cand.index_select(0, first).int()  # (V_out, 4), ordered by key
     pairs = _split_pairs(k_idx, in_rows, out_rows, K)
     return Rulebook(ks, st, pd, False, V, pairs, out_coords, out_shape)
 

@@ -1,9 +1,12 @@
-"""Benchmark: `SubMConv3d` forward + backward vs spconv (CPU) and vs a dense `F.conv3d`.
+"""Benchmark: `SubMConv3d` and `SparseConv3d` forward + backward vs spconv (CPU) and vs a
+dense `F.conv3d`.
 
 1. ~30k active voxels of a 10-sweep cloud on the voxel configs' 41 x 1024 x 1024 grid,
    16 -> 16 channels, 3x3x3: ours vs spconv's SubMConv3d, both forward + backward (goal:
    ours <= 1x spconv); the rulebook build is also timed alone.
-2. The same cloud on a small 41 x 128 x 128 grid: ours vs a dense conv3d over the whole grid
+2. The same sites through the encoder's first downsampling (3x3x3, stride 2, padding 1,
+   16 -> 32 channels): ours vs spconv's SparseConv3d, forward + backward (goal <= 1x).
+3. The same cloud on a small 41 x 128 x 128 grid: ours vs a dense conv3d over the whole grid
    (the full 41 x 1024 x 1024 grid is never densified: 16 channels would take 2.7 GB).
 
 One thread for all (spconv CPU may sum wrongly with several threads); spconv's CPU backward
@@ -23,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from msf3d_minimal.ops import voxelize
-from msf3d_minimal.ops.sparse import SparseTensor, SubMConv3d, build_rulebook
+from msf3d_minimal.ops.sparse import SparseConv3d, SparseTensor, SubMConv3d, build_rulebook
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _timing import median_ms  # noqa: E402
@@ -83,6 +86,31 @@ def main() -> None:
     rows.append((name, "ours rulebook only", t_rb, "", float("nan"), "", ""))
     rows.append((name, "ours fwd+bwd (cached rulebook)", t_cached, "", float("nan"), "", ""))
 
+    # the encoder's first downsampling: 3x3x3, stride 2, padding 1, 16 -> 32 channels
+    down = SparseConv3d(C, 2 * C, 3, 2, 1, bias=False)
+
+    def ours_down():
+        x = SparseTensor(torch.randn(len(big), C, requires_grad=True), big, big_shape, 1)
+        down(x).features.square().sum().backward()
+
+    t_down = median_ms(ours_down, reps)
+    t_down_rb = median_ms(lambda: build_rulebook(x, 3, 2, 1, subm=False), reps)
+    try:
+        ref_down = spconv.SparseConv3d(C, 2 * C, 3, 2, 1, bias=False)
+
+        def ref_down_fn():
+            feats = torch.randn(len(big), C, requires_grad=True)
+            y = ref_down(spconv.SparseConvTensor(feats, big, list(big_shape), 1))
+            y.features.square().sum().backward()
+
+        t_ref_down = median_ms(ref_down_fn, reps)
+        ratio = f"{t_down / t_ref_down:.2f}x"
+    except NameError:  # spconv missing (its import above failed)
+        t_ref_down, ratio = float("nan"), "n/a (spconv missing)"
+    name_down = f"{name}, stride 2, 16 -> 32"
+    rows.append((name_down, "ours fwd+bwd (with rulebook)", t_down, "spconv fwd+bwd", t_ref_down, ratio, "<= 1x"))  # fmt: skip
+    rows.append((name_down, "ours rulebook only", t_down_rb, "", float("nan"), "", ""))
+
     small, small_shape = sites((0.8, 0.8, 0.2), 10**6), (41, 128, 128)
     t_small = median_ms(lambda: ours_fn(small, small_shape), reps)
     dense_conv = torch.nn.Conv3d(C, C, 3, padding=1, bias=False)
@@ -105,7 +133,9 @@ def main() -> None:
         )
     )
 
-    print(f"SubM 3x3x3 conv, {C} -> {C} channels, 1 thread, median of {reps} runs\n")
+    print(
+        f"Sparse 3x3x3 convs (SubM {C} -> {C}, strided {C} -> {2 * C}), 1 thread, median of {reps} runs\n"
+    )
     print("| grid | ours | ours (ms) | reference | ref (ms) | ours / ref | goal |")
     print("|---|---|---|---|---|---|---|")
     for grid, a, ta, b, tb, r, goal in rows:
