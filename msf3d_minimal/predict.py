@@ -23,6 +23,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from msf3d_minimal.cli import add_runtime_options, check_output_file
+from msf3d_minimal.constants import MODALITY_BRANCHES
 from msf3d_minimal.errors import add_debug_option, command_main
 from msf3d_minimal.eval.export import write_submission
 from msf3d_minimal.utils import progress
@@ -122,7 +123,8 @@ def predict_split(
     """{layer: submission dict} for every sample of ``split``."""
     from msf3d_minimal.data import NuScenesDataset
 
-    dataset = NuScenesDataset.from_config(cfg, dataroot, version, split=split)
+    load_images = MODALITY_BRANCHES[cfg.modality][0]  # (a LiDAR-only model needs no JPEGs)
+    dataset = NuScenesDataset.from_config(cfg, dataroot, version, split, load_images=load_images)
     dataset.check_sensor_files()  # a missing file is named before the first forward pass
     per_layer = predict_dataset(model, dataset, layers, log=log, quiet=quiet)
     return {layer: to_submission(dets, cfg) for layer, dets in per_layer.items()}

@@ -64,6 +64,7 @@ from msf3d_minimal.checkpoint import (
 )
 from msf3d_minimal.cli import add_runtime_options, apply_overrides
 from msf3d_minimal.config import PRESETS, Config, preset
+from msf3d_minimal.constants import MODALITY_BRANCHES
 from msf3d_minimal.data.augment import augment_batch
 from msf3d_minimal.distributed import (  # (also importable from here, where they lived before)
     Context,
@@ -376,7 +377,9 @@ def build_run(cfg, ctx, out_dir, data: dict, max_samples, init_from, teacher, sa
     check_modality_dropout(cfg)
     seed_everything(cfg.train.seed + ctx.rank)
     dataroot, version, split = data["dataroot"], data["version"], data["split"]
-    dataset = NuScenesDataset.from_config(cfg, dataroot, version, split=split)
+    # a LiDAR-only model (without a teacher, which may see cameras) skips decoding the JPEGs
+    load_images = MODALITY_BRANCHES[cfg.modality][0] or teacher is not None
+    dataset = NuScenesDataset.from_config(cfg, dataroot, version, split, load_images=load_images)
     if len(dataset) == 0:
         raise InputValueError(f"split {split!r} of {dataroot} ({version}) has no samples")
     used = range(len(dataset) if max_samples is None else min(max_samples, len(dataset)))

@@ -82,6 +82,18 @@ def test_photometric_changes_images_only_and_stays_uint8(item):
     assert not torch.equal(aug["images"], item["images"])
 
 
+def test_samples_without_images_augment_as_with_them(item):
+    # a LiDAR-only model loads no images: its points, boxes and projections, and every later
+    # sample's, must be augmented exactly as if the images were there (the same random draws)
+    blind = dict(item, images=torch.zeros(6, 3, 0, 0, dtype=torch.uint8))
+    seen = augment_batch(collate([item, item]), AugmentConfig(), np.random.default_rng(3))
+    unseen = augment_batch(collate([blind, blind]), AugmentConfig(), np.random.default_rng(3))
+    for k in ("points", "gt_boxes", "gt_labels"):
+        assert all(torch.equal(x, y) for x, y in zip(seen[k], unseen[k])), k
+    assert torch.equal(seen["lidar2img"], unseen["lidar2img"])
+    assert unseen["images"].shape == (2, 6, 3, 0, 0)
+
+
 def test_batch_is_seeded_and_leaves_the_input_alone(item):
     batch = collate([item, item])
     snapshot = {k: v.clone() for k, v in batch.items() if isinstance(v, torch.Tensor)}

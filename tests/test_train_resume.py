@@ -109,3 +109,28 @@ def test_refuses_cuda_without_cuda():
         pytest.skip("this machine has CUDA")
     with pytest.raises(RuntimeError, match="--device cuda"):
         setup_process("cuda")
+
+
+def test_lidar_run_skips_the_images_and_trains_as_with_them(tmp_path, monkeypatch):
+    from msf3d_minimal import train as train_module
+    from msf3d_minimal.data import NuScenesDataset
+
+    flags = []
+    init = NuScenesDataset.__init__
+
+    def spy(self, *args, **kwargs):
+        flags.append(kwargs.get("load_images", True))
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(NuScenesDataset, "__init__", spy)
+    cfg = small_config(modality="lidar", data__num_sweeps=0)
+    train_on_samples(cfg, tmp_path / "blind", max_samples=2)
+    assert flags[0] is False  # the training set decodes no JPEG
+    flags.clear()
+    branches = {**train_module.MODALITY_BRANCHES, "lidar": (True, True)}  # train's copy only
+    monkeypatch.setattr(train_module, "MODALITY_BRANCHES", branches)  # -> it loads them
+    train_on_samples(cfg, tmp_path / "seeing", max_samples=2)
+    assert flags[0] is True
+    a = load_checkpoint(tmp_path / "blind" / "final.pt")["model"]
+    b = load_checkpoint(tmp_path / "seeing" / "final.pt")["model"]
+    assert _weights_equal(a, b)

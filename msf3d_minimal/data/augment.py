@@ -12,7 +12,9 @@ Per sample, in this order:
 3. GT whose center leaves ``pc_range`` is dropped (mmdet3d's ObjectRangeFilter);
 4. the points are shuffled (which points a full voxel keeps is random, as in the reference);
 5. photometric distortion of each camera image (brightness, contrast, saturation, each with
-   probability 0.5; mmdet's PhotoMetricDistortionMultiViewImage).
+   probability 0.5; mmdet's PhotoMetricDistortionMultiViewImage), drawn also when a sample
+   carries no images (a LiDAR-only model does not load them), so that the random numbers, and
+   every later sample's augmentation, do not depend on whether images were loaded.
 
 Randomness comes from a ``numpy.random.Generator`` the caller seeds (training seeds it with the
 run's seed, the process rank and the global step, so a resumed run augments identically).
@@ -67,17 +69,25 @@ def transform_boxes(boxes: torch.Tensor, A: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(out).to(boxes.dtype)
 
 
-def photometric(images: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
-    """uint8 [V, 3, H, W] -> uint8, each view with its own brightness / contrast / saturation."""
+def photometric_jitter(rng: np.random.Generator, views: int) -> list[tuple]:
+    """Per view (brightness delta, contrast factor, saturation factor), each None with
+    probability 0.5: delta in [-32, 32], factors in [0.5, 1.5], drawn view by view in that order.
+    """
+    draw = lambda lo, hi: rng.uniform(lo, hi) if rng.random() < 0.5 else None  # noqa: E731
+    return [(draw(-32.0, 32.0), draw(0.5, 1.5), draw(0.5, 1.5)) for _ in range(views)]
+
+
+def photometric(images: torch.Tensor, jitter: list[tuple]) -> torch.Tensor:
+    """uint8 [V, 3, H, W] -> uint8, view v changed by ``jitter[v]`` (`photometric_jitter`)."""
     x = images.float()  # (V, 3, H, W)
-    for v in range(x.shape[0]):
-        if rng.random() < 0.5:  # brightness: add a delta in [-32, 32]
-            x[v] += rng.uniform(-32.0, 32.0)
-        if rng.random() < 0.5:  # contrast: scale by [0.5, 1.5]
-            x[v] *= rng.uniform(0.5, 1.5)
-        if rng.random() < 0.5:  # saturation: blend with the grey image by [0.5, 1.5]
+    for v, (brightness, contrast, saturation) in enumerate(jitter):
+        if brightness is not None:
+            x[v] += brightness
+        if contrast is not None:
+            x[v] *= contrast
+        if saturation is not None:  # blend with the grey image
             grey = (x[v] * torch.tensor([0.299, 0.587, 0.114]).view(3, 1, 1)).sum(0)
-            x[v] = grey + rng.uniform(0.5, 1.5) * (x[v] - grey)
+            x[v] = grey + saturation * (x[v] - grey)
     return x.clamp_(0, 255).round_().to(torch.uint8)
 
 
@@ -103,8 +113,10 @@ def augment_sample(sample: dict, cfg, rng: np.random.Generator, pc_range=PC_RANG
         out["gt_tokens"] = [t for t, k in zip(sample["gt_tokens"], keep) if k]
     l2i = sample["lidar2img"]
     out["lidar2img"] = (l2i.double() @ torch.from_numpy(np.linalg.inv(A))).to(l2i.dtype)
-    if cfg.photometric and "images" in sample and sample["images"].numel():
-        out["images"] = photometric(sample["images"], rng)
+    if cfg.photometric:  # drawn even without images, so that the random stream is the same
+        jitter = photometric_jitter(rng, l2i.shape[0])
+        if "images" in sample and sample["images"].numel():
+            out["images"] = photometric(sample["images"], jitter)
     return out
 
 
