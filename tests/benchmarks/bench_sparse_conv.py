@@ -38,6 +38,29 @@ def sites(voxel_size, max_voxels):
     return torch.cat([torch.zeros(len(c), 1, dtype=torch.int32), c], 1)  # (V, 4) b, z, y, x
 
 
+def spconv_ms(make_conv, coords, shape, cin: int, reps: int) -> float:
+    """Median ms of spconv's conv ``make_conv(spconv.pytorch)`` forward + backward on the sites
+    ``coords`` (NaN when spconv is missing)."""
+    try:
+        import spconv.pytorch as spconv
+        import spconv.pytorch.ops as spconv_ops
+    except ImportError:
+        return float("nan")
+    spconv_ops.get_current_stream = lambda: 0  # CPU backward
+    conv = make_conv(spconv)
+
+    def run():
+        feats = torch.randn(len(coords), cin, requires_grad=True)
+        y = conv(spconv.SparseConvTensor(feats, coords, list(shape), 1))
+        y.features.square().sum().backward()
+
+    return median_ms(run, reps)
+
+
+def ratio(ours: float, ref: float) -> str:
+    return "n/a (spconv missing)" if ref != ref else f"{ours / ref:.2f}x"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (CI smoke run)")
@@ -63,26 +86,9 @@ def main() -> None:
     t_rb = median_ms(lambda: build_rulebook(x, 3, 1, 1, subm=True), reps)
     rb = build_rulebook(x, 3, 1, 1, subm=True)
     t_cached = median_ms(lambda: ours_fn(big, big_shape, rb), reps)
-    try:
-        import spconv.pytorch as spconv
-        import spconv.pytorch.ops as spconv_ops
-
-        spconv_ops.get_current_stream = lambda: 0  # CPU backward
-        ref = spconv.SubMConv3d(C, C, 3, bias=False, indice_key="bench")
-
-        def ref_fn():
-            feats = torch.randn(len(big), C, requires_grad=True)
-            y = ref(spconv.SparseConvTensor(feats, big, list(big_shape), 1))
-            y.features.square().sum().backward()
-
-        t_ref = median_ms(ref_fn, reps)
-        ratio = f"{t_ours / t_ref:.2f}x"
-    except ImportError:
-        t_ref, ratio = float("nan"), "n/a (spconv missing)"
+    t_ref = spconv_ms(lambda sp: sp.SubMConv3d(C, C, 3, bias=False, indice_key="b"), big, big_shape, C, reps)  # fmt: skip
     name = f"41x1024x1024, {len(big)} active"
-    rows.append(
-        (name, "ours fwd+bwd (with rulebook)", t_ours, "spconv fwd+bwd", t_ref, ratio, "<= 1x")
-    )
+    rows.append((name, "ours fwd+bwd (with rulebook)", t_ours, "spconv fwd+bwd", t_ref, ratio(t_ours, t_ref), "<= 1x"))  # fmt: skip
     rows.append((name, "ours rulebook only", t_rb, "", float("nan"), "", ""))
     rows.append((name, "ours fwd+bwd (cached rulebook)", t_cached, "", float("nan"), "", ""))
 
@@ -95,20 +101,9 @@ def main() -> None:
 
     t_down = median_ms(ours_down, reps)
     t_down_rb = median_ms(lambda: build_rulebook(x, 3, 2, 1, subm=False), reps)
-    try:
-        ref_down = spconv.SparseConv3d(C, 2 * C, 3, 2, 1, bias=False)
-
-        def ref_down_fn():
-            feats = torch.randn(len(big), C, requires_grad=True)
-            y = ref_down(spconv.SparseConvTensor(feats, big, list(big_shape), 1))
-            y.features.square().sum().backward()
-
-        t_ref_down = median_ms(ref_down_fn, reps)
-        ratio = f"{t_down / t_ref_down:.2f}x"
-    except NameError:  # spconv missing (its import above failed)
-        t_ref_down, ratio = float("nan"), "n/a (spconv missing)"
+    t_ref_down = spconv_ms(lambda sp: sp.SparseConv3d(C, 2 * C, 3, 2, 1, bias=False), big, big_shape, C, reps)  # fmt: skip
     name_down = f"{name}, stride 2, 16 -> 32"
-    rows.append((name_down, "ours fwd+bwd (with rulebook)", t_down, "spconv fwd+bwd", t_ref_down, ratio, "<= 1x"))  # fmt: skip
+    rows.append((name_down, "ours fwd+bwd (with rulebook)", t_down, "spconv fwd+bwd", t_ref_down, ratio(t_down, t_ref_down), "<= 1x"))  # fmt: skip
     rows.append((name_down, "ours rulebook only", t_down_rb, "", float("nan"), "", ""))
 
     small, small_shape = sites((0.8, 0.8, 0.2), 10**6), (41, 128, 128)
