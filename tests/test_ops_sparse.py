@@ -111,27 +111,30 @@ def test_rulebook_shared_by_key_and_checked():
     assert sum(len(i) for i, _ in rb2.pairs) == sum(len(i) for i, _ in rb.pairs)
 
 
-@pytest.mark.parametrize("spread", ["dense", "colliding"])
-def test_neighbour_lookup_equals_a_dictionary(spread):
-    from msf3d_minimal.ops.sparse import _find
+@pytest.mark.parametrize("case", ["dense", "crowded", "beyond int32"])
+def test_neighbour_lookup_equals_a_dictionary(case, monkeypatch):
+    from msf3d_minimal.ops import sparse
 
     g = torch.Generator().manual_seed(3)
-    if spread == "dense":  # keys close together: a slot each
-        keys = torch.randperm(5000, generator=g)[:1200]
-    else:  # every key a multiple of a large power of two: all in a few slots
-        keys = torch.randperm(4000, generator=g)[:300] * 2**19 + torch.randint(0, 3, (300,), generator=g)  # fmt: skip
-        keys = torch.unique(keys)[torch.randperm(len(torch.unique(keys)), generator=g)]
-    queries = torch.cat([keys[torch.randint(0, len(keys), (400,), generator=g)],
-                         keys[:200] + 1, torch.randint(0, int(keys.max()) + 5, (600,), generator=g)])  # fmt: skip
+    keys = torch.randperm(5000, generator=g)[:1200]  # (V,) unique
+    if case == "crowded":  # a 16-slot table: most keys lose their slot, found again by search
+        monkeypatch.setattr(sparse, "table_bits", lambda n: 4)
+    if case == "beyond int32":  # keys the hash truncates to 31 bits: they all collide
+        keys = keys * 2**33 + 7
+    queries = torch.cat([keys[torch.randint(0, len(keys), (400,), generator=g)], keys[:200] + 1,
+                         torch.randint(0, int(keys.max()) + 5, (600,), generator=g)])  # fmt: skip
     queries = queries.view(3, -1)
-    rows, found = _find(keys, queries)
+    shared = len(keys) - sparse._slots(keys, sparse.table_bits(len(keys))).unique().numel()
+    assert (shared > 0) == (case != "dense")  # (near keys spread with no collision at all)
+    rows, found = sparse._find(keys, queries)
     where = {int(k): i for i, k in enumerate(keys)}
     expect = torch.tensor([int(q) in where for q in queries.view(-1)]).view(queries.shape)
     assert torch.equal(found, expect) and found.any() and not found.all()
     assert all(where[int(q)] == int(r) for q, r in zip(queries[found], rows[found]))
-    rows32, found32 = _find(keys.int(), queries.int())  # int32 keys, as the rulebook uses
-    assert torch.equal(found32, found) and torch.equal(rows32[found], rows[found])
-    empty_rows, none = _find(keys[:0], queries)
+    if case != "beyond int32":  # int32 keys, as the rulebook uses them
+        rows32, found32 = sparse._find(keys.int(), queries.int())
+        assert torch.equal(found32, found) and torch.equal(rows32[found], rows[found])
+    empty_rows, none = sparse._find(keys[:0], queries)
     assert not none.any() and empty_rows.shape == queries.shape
 
 

@@ -4,10 +4,11 @@ A LiDAR voxel grid is >99% empty, so SECOND (Yan et al., 2018) convolves only th
 sites. The computation has two halves, as in spconv:
 
 1. the **rulebook**: for every kernel offset k, the pairs (input row, output row) such that
-   output site o reads input site i = o * stride - padding + k. It is built by hashing every
-   active site to one integer key ((b * D + z) * H + y) * W + x, sorting the keys once and
-   looking every candidate neighbour up with `torch.searchsorted` (a sorted table serves as the
-   hash table; no Python loop over sites);
+   output site o reads input site i = o * stride - padding + k. Every active site becomes one
+   integer key ((b * D + z) * H + y) * W + x; a SubM conv looks each candidate neighbour's key
+   up in a hash table of the site keys, a strided conv finds its output sites with
+   `torch.unique` over the keys every (input site, offset) pair proposes (no Python loop
+   over sites);
 2. **gather - matmul - scatter**: for each kernel offset (27 for 3 x 3 x 3), gather the input
    rows, multiply by that offset's (cin, cout) weight, and add them into the output rows.
 
@@ -162,10 +163,9 @@ def build_rulebook(x: SparseTensor, kernel_size, stride, padding, subm: bool) ->
     kd, kh, kw, in_rows = ok.nonzero(as_tuple=True)  # (N_pairs,) sorted by offset
     k_idx = (kd * ks[1] + kh) * ks[2] + kw  # row-major offset index, like the weight
     at = lambda axis, k: axis_o[axis].index_select(0, k * V + in_rows)  # noqa: E731 (o of a pair)
-    cand = torch.stack([coords[:, 0].index_select(0, in_rows), at(0, kd), at(1, kh), at(2, kw)], 1)
-    out_keys, out_rows = torch.unique(
-        _keys(cand, out_shape), return_inverse=True
-    )  # cand: b, z, y, x
+    b = coords[:, 0].index_select(0, in_rows)  # (N_pairs,)
+    cand = torch.stack([b, at(0, kd), at(1, kh), at(2, kw)], 1)  # (N_pairs, 4) b, z, y, x
+    out_keys, out_rows = torch.unique(_keys(cand, out_shape), return_inverse=True)
     first = torch.full((out_keys.numel(),), cand.shape[0], dtype=torch.long, device=dev)
     first.scatter_reduce_(0, out_rows, torch.arange(cand.shape[0], device=dev), "amin")
     out_coords = cand.index_select(0, first).int()  # (V_out, 4), ordered by key
@@ -195,7 +195,7 @@ def _subm_rulebook(x: SparseTensor, ks) -> Rulebook:
     K = offs.shape[0]
     half = K // 2  # offsets before the center; the rest are their mirrors
     delta = (offs[:half, 0] * Hp + offs[:half, 1]) * Wp + offs[:half, 2]  # (half,)
-    rows, found = _find(keys, keys[None, :] + delta[:, None])  # (half, V) each
+    rows, found = _find(keys, keys[None, :] + delta.to(keys.dtype)[:, None])  # (half, V) each
     k_idx, out_rows = found.nonzero(as_tuple=True)  # sorted by k
     in_rows = rows[k_idx, out_rows].long()  # offset k: out site out_rows reads in_rows
     counts = torch.bincount(k_idx, minlength=half).tolist()
@@ -210,24 +210,36 @@ def _gather(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t.index_select(0, index.reshape(-1)).view(index.shape)
 
 
+def table_bits(num_keys: int) -> int:
+    """log2 of the hash table size of `_find` for ``num_keys`` keys: 16 to 32 slots per key."""
+    return max(12, (16 * num_keys - 1).bit_length())
+
+
+def _slots(keys: torch.Tensor, bits: int) -> torch.Tensor:
+    """int64 slot in [0, 2^bits) of every key: the top ``bits`` of the low 32 bits of the key's
+    low 31 bits times 2^32 / golden ratio (Fibonacci hashing; < 2^63, so no overflow)."""
+    return (((keys.long() & 0x7FFFFFFF) * 0x9E3779B1) & 0xFFFFFFFF) >> (32 - bits)
+
+
 def _find(keys: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows of the unique integer ``keys`` [V] that equal ``queries`` [...]: (rows, found),
     both shaped like ``queries``; ``rows`` is meaningful only where ``found``.
 
-    A hash table of about 64 slots per key, indexed by a key's low bits, holds in each slot the
-    row of one key there (the last). A query reads its slot, and is found when that row's key
-    equals it. A key that lost its slot to another can only be found that way by luck, so the
-    queries whose slot is shared are looked up again among the few lost keys (sorted).
+    A hash table of 16 to 32 slots per key (`_slots`: a multiplicative hash, which spreads
+    keys that differ by the grid's strides) holds in each slot the row of one key that hashes
+    there (the last). A query reads its slot and is found when that row's key equals it. A key that lost its slot to another can only be found
+    that way by luck, so the queries whose slot is shared are looked up again among the few
+    lost keys (sorted).
     """
     V, dev = keys.numel(), keys.device
     if V == 0:
         return torch.zeros_like(queries), torch.zeros_like(queries, dtype=torch.bool)
-    mask = (1 << max(16, (64 * V).bit_length())) - 1  # slots - 1 (a power of two - 1)
-    slot = keys & mask
+    bits = table_bits(V)
+    slot = _slots(keys, bits)  # (V,)
     row = torch.arange(V, dtype=torch.int32, device=dev)
-    table = torch.full((mask + 1,), -1, dtype=torch.int32, device=dev)
-    table.scatter_reduce_(0, slot.long(), row, "amax")  # (slots,) the last row in each slot, or -1
-    rows = _gather(table, queries & mask).clamp_(min=0)
+    table = torch.full((1 << bits,), -1, dtype=torch.int32, device=dev)
+    table.scatter_reduce_(0, slot, row, "amax")  # (slots,) the last row in each slot, or -1
+    rows = _gather(table, _slots(queries, bits)).clamp_(min=0)
     found = _gather(keys, rows) == queries  # (an empty slot's 0 is row 0, whose key is elsewhere)
     lost = _gather(table, slot) != row  # (V,) keys whose slot holds another row
     if lost.any():
