@@ -183,5 +183,5 @@ def _parse_json(path: Path):
                     raise InputValueError(f"{path}: not valid JSON ({e})") from None
             try:
                 return json.loads(data[:])
-            except ValueError as e:  # an error after the first NaN
+            except (ValueError, RecursionError) as e:  # an error after the first NaN
                 raise InputValueError(f"{path}: not valid JSON ({e})") from e

@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -77,16 +78,19 @@ def test_null_velocity_is_nan_on_both_paths(tmp_path, no_generic):
 
 
 @pytest.mark.parametrize(
-    "change",
+    "change, message",
     [
-        {"num_pts": 5.0},  # a float num_pts: not the typed path's int
-        {"translation": [1.0, 2.0, None]},  # null outside a velocity
-        {"detection_name": "spaceship"},
-        {"size": [1.0, 1.0]},
-        {"detection_score": True},
+        ({"num_pts": 5.0}, "field 'num_pts' must be an integer"),
+        ({"translation": [1.0, 2.0, None]}, "has a non-finite 'translation'"),
+        ({"translation": [1.0, "2", 3.0]}, "field 'translation' is not numeric"),
+        ({"translation": "123"}, "field 'translation' must have 3 values"),
+        ({"detection_name": "spaceship"}, "has unknown detection_name 'spaceship'"),
+        ({"size": [1.0, 1.0]}, "field 'size' must have 3 values"),
+        ({"detection_score": True}, "field 'detection_score' is not numeric"),
+        ({"detection_score": "0.25"}, "field 'detection_score' is not numeric"),
     ],
 )
-def test_files_the_types_reject_are_read_generically(tmp_path, change):
+def test_files_the_types_reject_get_the_generic_readers_error(tmp_path, change, message):
     gt, sub = random_case(5, num_samples=4)
     sub = copy.deepcopy(sub)
     tok = next(t for t, v in sub["results"].items() if v)
@@ -95,14 +99,30 @@ def test_files_the_types_reject_are_read_generically(tmp_path, change):
     path.write_text(json.dumps(sub))
     assert schema.decode(path, schema.Submission) is None
     g = load_gt(gt)
-    try:
-        expected = load_submission(sub, g)
-    except ValueError as err:  # the same error from the file, naming the same box
-        with pytest.raises(ValueError) as from_file:
-            load_submission(path, g)
-        assert str(from_file.value).replace(str(path), "submission") == str(err)
-        return
-    assert same_boxes(load_submission(path, g)[0], expected[0])
+    with pytest.raises(ValueError, match=re.escape(f"box 0 of sample {tok} {message}")) as d:
+        load_submission(sub, g)
+    with pytest.raises(ValueError) as f:  # the same error from the file
+        load_submission(path, g)
+    assert str(f.value).replace(str(path), "submission") == str(d.value)
+
+
+def test_gt_file_with_a_bad_value_gets_the_generic_readers_error(tmp_path):
+    gt, _ = random_case(4, num_samples=3)
+    gt = copy.deepcopy(gt)
+    tok = next(t for t, v in gt["results"].items() if v)
+    gt["results"][tok][0]["size"] = [1.0, 0.0, 1.0]  # well typed, a bad value
+    (tmp_path / "gt.json").write_text(json.dumps(gt))
+    assert schema.decode(tmp_path / "gt.json", schema.GTFile) is not None
+    with pytest.raises(ValueError, match=f"box 0 of sample {tok} has size <= 0"):
+        load_gt(tmp_path / "gt.json")
+
+
+def test_deeply_nested_meta_is_a_clear_error(tmp_path):
+    gt, sub = random_case(5, num_samples=3)
+    text = json.dumps(sub).replace('"meta": {', '"meta": {"deep": ' + "[" * 100_000 + "]" * 100_000 + ", ", 1)  # fmt: skip
+    (tmp_path / "sub.json").write_text(text)
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_submission(tmp_path / "sub.json", load_gt(gt))
 
 
 def test_bare_nan_inside_a_string_is_not_taken_for_a_number(tmp_path):

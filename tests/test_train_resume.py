@@ -123,13 +123,14 @@ def test_lidar_run_skips_the_images_and_trains_as_with_them(tmp_path, monkeypatc
         init(self, *args, **kwargs)
 
     monkeypatch.setattr(NuScenesDataset, "__init__", spy)
-    cfg = small_config(modality="lidar", data__num_sweeps=0)
-    train_on_samples(cfg, tmp_path / "blind", max_samples=2)
+    # batch 2: the second sample's augmentation draws after the first one's photometric jitter
+    cfg = small_config(modality="lidar", data__num_sweeps=0, train__batch_size=2)
+    train_on_samples(cfg, tmp_path / "blind", max_samples=4)
     assert flags[0] is False  # the training set decodes no JPEG
     flags.clear()
     branches = {**train_module.MODALITY_BRANCHES, "lidar": (True, True)}  # train's copy only
     monkeypatch.setattr(train_module, "MODALITY_BRANCHES", branches)  # -> it loads them
-    train_on_samples(cfg, tmp_path / "seeing", max_samples=2)
+    train_on_samples(cfg, tmp_path / "seeing", max_samples=4)
     assert flags[0] is True
     a = load_checkpoint(tmp_path / "blind" / "final.pt")["model"]
     b = load_checkpoint(tmp_path / "seeing" / "final.pt")["model"]

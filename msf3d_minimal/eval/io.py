@@ -42,6 +42,16 @@ FINITE = ("translation", "size", "rotation")  # velocity may be NaN
 ATTR_INDEX = {"": -1, **{name: i for i, name in enumerate(ATTRIBUTES)}}  # '' -> -1
 NAMES = {"detection_name": CLASS_INDEX, "attribute_name": ATTR_INDEX}  # field -> code of a name
 ALLOWED = {"detection_name": list(CLASSES), "attribute_name": ["", *ATTRIBUTES]}
+NOT_NUMBERS = (str, bool, np.bool_)  # numpy would read "1.5" and True as numbers
+
+
+def _only(values: list, integers: bool = False) -> bool:
+    """Whether ``values`` hold numbers only (None, read as NaN, counts as one unless
+    ``integers``): no str or bool, and with ``integers`` no float either."""
+    kinds = set(map(type, values))
+    if integers:
+        return all(issubclass(t, (int, np.integer)) and not issubclass(t, NOT_NUMBERS) for t in kinds)  # fmt: skip
+    return not any(issubclass(t, NOT_NUMBERS) for t in kinds)
 
 
 # ----------------------------------------------------------------------------- JSON files
@@ -91,11 +101,18 @@ def _stack(items: list, get, widths: dict, typed: bool = False) -> list | None:
     """float64 [n, width] arrays of the fields ``widths`` (name -> width) of ``items``, read by
     ``get(name, ...)``; None if a list's length differs (typed: the decoder has checked them)."""
     n, total = len(items), sum(widths.values())
-    if n and not typed and any(set(map(len, map(get(k), items))) != {w} for k, w in widths.items()):
-        return None
     lists = chain.from_iterable(map(get(*widths), items))  # every field of item 0, of item 1, ...
-    flat = np.fromiter(chain.from_iterable(lists), np.float64, count=n * total).reshape(n, total)
-    return [np.ascontiguousarray(a) for a in np.split(flat, np.cumsum([*widths.values()])[:-1], 1)]
+    if typed:
+        flat = np.fromiter(chain.from_iterable(lists), np.float64, count=n * total)
+    else:
+        if n and any(set(map(len, map(get(k), items))) != {w} for k, w in widths.items()):
+            return None
+        values = list(chain.from_iterable(lists))
+        if not _only(values):
+            return None
+        flat = np.array(values, dtype=np.float64)
+    parts = np.split(flat.reshape(n, total), np.cumsum([*widths.values()])[:-1], 1)
+    return [np.ascontiguousarray(a) for a in parts]
 
 
 def _check_fields(at: str, b, keys) -> None:
@@ -115,6 +132,12 @@ def _check_fields(at: str, b, keys) -> None:
             continue
         if key == "sample_token":
             continue
+        if not width and isinstance(v, (list, dict)):
+            raise InputValueError(f"{at} field '{key}' must be one number: {v!r}")
+        if not _only(v if width else [v]):
+            raise InputValueError(f"{at} field '{key}' is not numeric: {v!r}")
+        if key == "num_pts" and not _only([v], integers=True):
+            raise InputValueError(f"{at} field 'num_pts' must be an integer: {v!r}")
         try:
             a = np.asarray(v, dtype=np.int64 if key == "num_pts" else np.float64)
         except (TypeError, ValueError):
@@ -136,9 +159,9 @@ def boxes_from_results(
 
     where: a name for error messages (the file). GT boxes need ``num_pts`` and
     ``attribute_name``; predictions need ``detection_score`` and ``attribute_name`` and may carry
-    ``num_pts`` (the devkit reads it; default -1). typed: the boxes are `schema.Prediction`s
-    (fields of the right types already); then a bad value gives None instead of an error, and
-    the caller reads the file again as dicts to name the bad box.
+    ``num_pts`` (the devkit reads it; default -1). typed: the boxes are `schema` structs
+    (`Prediction` or `GTBox`, fields of the right types already); then a bad value gives None
+    instead of an error, and the caller reads the file again as dicts to name the bad box.
     """
     lists = [results[t] for t in tokens]
     for tok, lst in zip(tokens, lists):
@@ -178,7 +201,10 @@ def _fast_boxes(boxes, tokens, counts, sample, keys, typed=False) -> BoxSet | No
     translation, size, rotation, velocity = geometry
     label = np.fromiter(map(CLASS_INDEX.__getitem__, column("detection_name")), np.int64, count=n)
     attr = np.fromiter(map(ATTR_INDEX.__getitem__, column("attribute_name")), np.int64, count=n)
-    values = np.array(list(column(keys[-1])), dtype=np.int64 if is_gt else np.float64)
+    last = list(column(keys[-1]))
+    if not typed and not _only(last, integers=is_gt):
+        return None
+    values = np.array(last, dtype=np.int64 if is_gt else np.float64)
     if values.shape != (n,) or not (size > 0).all() or not np.isfinite(values).all():
         return None
     score, num_pts = (np.full(n, -1.0), values) if is_gt else (values, np.full(n, -1, np.int64))
@@ -186,7 +212,10 @@ def _fast_boxes(boxes, tokens, counts, sample, keys, typed=False) -> BoxSet | No
         num_pts = np.fromiter(column("num_pts"), np.int64, count=n)
     elif not is_gt and n and max(map(len, boxes)) > len(keys):  # some predictions carry num_pts
         idx = [i for i, b in enumerate(boxes) if "num_pts" in b]
-        num_pts[idx] = np.array([boxes[i]["num_pts"] for i in idx], dtype=np.int64)
+        given = [boxes[i]["num_pts"] for i in idx]
+        if not _only(given, integers=True):
+            return None
+        num_pts[idx] = np.array(given, dtype=np.int64)
     return BoxSet(list(tokens), sample, translation, size, rotation, velocity, label, score,
                   attr, num_pts)  # fmt: skip
 
@@ -228,7 +257,7 @@ def load_gt(gt: dict | str | Path) -> GroundTruth:
         if isinstance(gt, (str, Path)):
             typed = schema.decode(gt, schema.GTFile)
             out = None if typed is None else _load_gt(typed, str(gt), typed=True)
-            del typed  # (freed before the collector runs again)
+            del typed  # (freed while the collector is off, as in load_submission)
             return out if out is not None else _load_gt(read_json(gt), str(gt))
         return _load_gt(gt, "GT")
 
@@ -301,7 +330,7 @@ def load_submission(results: dict | str | Path, gt: GroundTruth) -> tuple[BoxSet
         if isinstance(results, (str, Path)):
             typed = schema.decode(results, schema.Submission)
             out = None if typed is None else _load_submission(typed, str(results), gt, typed=True)
-            del typed  # freed here, before the collector runs again (it would scan it all)
+            del typed  # freed while the collector is off: at its next run it would scan it all
             if out is not None:
                 return out
             return _load_submission(read_json(results), str(results), gt)

@@ -7,9 +7,10 @@ dicts (no dict per box, no hashing of its keys); `msf3d_minimal.eval.io` then co
 numbers column by column.
 
 This is a fast path only. A file these types do not describe exactly (a missing field, a
-string where a number belongs, an unknown class name, a float ``num_pts``, Infinity, ...) decodes to None and is read
-by the generic parser, whose checks name the bad box. Fields the types do not list are ignored,
-as the generic reader ignores them. A null velocity component is NaN, as in the generic reader.
+string where a number belongs, an unknown class name, a float ``num_pts``, Infinity, nesting
+too deep, ...) decodes to None and is read by the generic parser, whose checks name the bad
+box. Fields the types do not list are ignored, as the generic reader ignores them. A null
+velocity component is NaN, as in the generic reader.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def decode(path: str | Path, kind: type) -> dict | None:
                 data = _DECODERS[kind].decode(text)
             except msgspec.DecodeError:
                 data = _decode_bare_nan(text[:], kind) if text.find(b"NaN") >= 0 else None
-    except (OSError, ValueError, msgspec.DecodeError):  # (an empty file: ValueError from mmap)
+    except (OSError, ValueError, RecursionError, msgspec.DecodeError):  # (empty: ValueError)
         return None
     return None if data is None else {f: getattr(data, f) for f in kind.__struct_fields__}
 
