@@ -18,7 +18,8 @@ numbers on valid input: a missing ``detection_score`` is an error (the devkit de
 score to -1); translation, size, rotation and score must be finite (the devkit
 only rejects NaN) and sizes > 0 (the devkit asserts this only for matched pairs); a box's
 ``sample_token`` must equal the key it is listed under; the 500-box limit is checked on every
-sample of the file. Velocity may be NaN (the database has NaN velocities too); a JSON null
+sample of the file; numbers must be JSON numbers (a string "1.5" or ``true`` is an error, and
+``num_pts`` an integer: the devkit truncates 5.7 to 5). Velocity may be NaN (the database has NaN velocities too); a JSON null
 number is read as NaN, so it passes only in a velocity.
 """
 
