@@ -9,8 +9,8 @@ same messages as the command line.
 Every command's ``main`` is made by `command_main` and goes through `run_command`: an
 `InputError` or an OSError (an unwritable folder, a full disk: the environment, not the code)
 is printed as one line, ``msf3d COMMAND: error: MESSAGE``, and the command exits with code 2;
-Ctrl-C prints one line and exits with 130. Anything else is a bug and keeps its traceback. ``--debug`` (or the environment
-variable ``MSF3D_DEBUG=1``) shows the traceback of every error.
+Ctrl-C prints one line and exits with 130. Anything else is a bug and keeps its traceback.
+``--debug`` (or the environment variable ``MSF3D_DEBUG=1``) shows the traceback of every error.
 """
 
 from __future__ import annotations

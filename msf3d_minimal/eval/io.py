@@ -19,14 +19,15 @@ score to -1); translation, size, rotation and score must be finite (the devkit
 only rejects NaN) and sizes > 0 (the devkit asserts this only for matched pairs); a box's
 ``sample_token`` must equal the key it is listed under; the 500-box limit is checked on every
 sample of the file; numbers must be JSON numbers (a string "1.5" or ``true`` is an error, and
-``num_pts`` an integer: the devkit truncates 5.7 to 5). Velocity may be NaN (the database has NaN velocities too); a JSON null
-number is read as NaN, so it passes only in a velocity.
+``num_pts`` an integer: the devkit truncates 5.7 to 5). Velocity may be NaN (the database has
+NaN velocities too); a JSON null number is read as NaN, so it passes only in a velocity.
 """
 
 from __future__ import annotations
 
 import json
 import operator
+from functools import partial
 from itertools import chain, repeat
 from pathlib import Path
 
@@ -133,8 +134,6 @@ def _check_fields(at: str, b, keys) -> None:
             continue
         if key == "sample_token":
             continue
-        if not width and isinstance(v, (list, dict)):
-            raise InputValueError(f"{at} field '{key}' must be one number: {v!r}")
         if not _only(v if width else [v]):
             raise InputValueError(f"{at} field '{key}' is not numeric: {v!r}")
         if key == "num_pts" and not _only([v], integers=True):
@@ -256,11 +255,18 @@ def load_gt(gt: dict | str | Path) -> GroundTruth:
     """
     with no_gc():
         if isinstance(gt, (str, Path)):
-            typed = schema.decode(gt, schema.GTFile)
-            out = None if typed is None else _load_gt(typed, str(gt), typed=True)
-            del typed  # (freed while the collector is off, as in load_submission)
-            return out if out is not None else _load_gt(read_json(gt), str(gt))
+            return _typed_first(gt, schema.GTFile, _load_gt)
         return _load_gt(gt, "GT")
+
+
+def _typed_first(path, kind: type, load):
+    """``load(data, where, typed)`` on the file decoded against ``kind`` (`schema`), and when
+    that gives None (the types do not describe the file, or a value is bad) on its plain JSON
+    parse, whose checks name the problem. Call with the collector off."""
+    typed = schema.decode(path, kind)
+    out = None if typed is None else load(typed, str(path), typed=True)
+    del typed  # freed while the collector is off: at its next run it would scan it all
+    return out if out is not None else load(read_json(path), str(path))
 
 
 def _load_gt(data, where: str, typed: bool = False) -> GroundTruth | None:
@@ -329,16 +335,11 @@ def load_submission(results: dict | str | Path, gt: GroundTruth) -> tuple[BoxSet
     """
     with no_gc():  # also while the parsed file is freed: the collector would scan all of it
         if isinstance(results, (str, Path)):
-            typed = schema.decode(results, schema.Submission)
-            out = None if typed is None else _load_submission(typed, str(results), gt, typed=True)
-            del typed  # freed while the collector is off: at its next run it would scan it all
-            if out is not None:
-                return out
-            return _load_submission(read_json(results), str(results), gt)
-        return _load_submission(results, "submission", gt)
+            return _typed_first(results, schema.Submission, partial(_load_submission, gt))
+        return _load_submission(gt, results, "submission")
 
 
-def _load_submission(data, where: str, gt: GroundTruth, typed: bool = False):
+def _load_submission(gt: GroundTruth, data, where: str, typed: bool = False):
     _need(data, ("results", "meta"), where)
     res = data["results"]
     if not isinstance(data["meta"], dict):  # (meta: null used to surface as a TypeError)

@@ -227,9 +227,9 @@ def _find(keys: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Tensor, torc
 
     A hash table of 16 to 32 slots per key (`_slots`: a multiplicative hash, which spreads
     keys that differ by the grid's strides) holds in each slot the row of one key that hashes
-    there (the last). A query reads its slot and is found when that row's key equals it. A key that lost its slot to another can only be found
-    that way by luck, so the queries whose slot is shared are looked up again among the few
-    lost keys (sorted).
+    there (the last). A query reads its slot and is found when that row's key equals it. A
+    key that lost its slot to another can only be found that way by luck, so the queries whose
+    slot is shared are looked up again among the few lost keys (sorted).
     """
     V, dev = keys.numel(), keys.device
     if V == 0:
@@ -247,8 +247,9 @@ def _find(keys: torch.Tensor, queries: torch.Tensor) -> tuple[torch.Tensor, torc
         shared[_gather(table, slot[lost]).long()] = True  # rows that hold a shared slot
         again = (~found & _gather(shared, rows)).nonzero(as_tuple=True)
         lost_keys, order = torch.sort(keys[lost])
-        pos = torch.searchsorted(lost_keys, queries[again]).clamp_(max=lost_keys.numel() - 1)
-        ok = lost_keys[pos] == queries[again]
+        q = queries[again]
+        pos = torch.searchsorted(lost_keys, q).clamp_(max=lost_keys.numel() - 1)
+        ok = lost_keys[pos] == q
         lost_rows = row[lost][order[pos]]
         rows[again] = torch.where(ok, lost_rows, rows[again])
         found[again] = ok

@@ -7,9 +7,8 @@ DCNv2 in stages 3-4 (the paper) and once with plain convs, and prints the DCN / 
 
 Timing: both variants in one subprocess, their passes interleaved (best of ``--repeats``), so
 that a change in the machine's load hits both alike. Memory: each variant in a fresh
-subprocess; on CPU the peak is the process's max RSS minus its RSS after the model and input
-were built (what one forward adds; large blocks are mmap-allocated so that freed tensors leave
-the RSS); on CUDA it is ``torch.cuda.max_memory_allocated``. Timings on a shared machine are
+subprocess; on CPU the peak is the process's max RSS after one forward minus its max RSS
+once the model and input were built (what the forward adds); on CUDA it is ``torch.cuda.max_memory_allocated``. Timings on a shared machine are
 noisy; the ratios, measured in the same run, are the numbers to read.
 
     python tests/benchmarks/bench_image_backbone.py [--quick] [--threads 2] [--device cpu]
@@ -24,15 +23,6 @@ import resource
 import subprocess
 import sys
 import time
-
-
-def _rss_bytes() -> int:
-    """Current resident set size (Linux /proc; elsewhere the max RSS so far)."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except OSError:
-        return _max_rss_bytes()
 
 
 def _max_rss_bytes() -> int:
@@ -70,7 +60,7 @@ def child(args) -> None:
         model = _build(args, args.dcn)
         if dev.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        base = _rss_bytes()  # model and input built, no activations yet
+        base = _max_rss_bytes()  # model and input built, no activations yet
         with torch.no_grad():
             model(images)
         sync()
