@@ -7,6 +7,7 @@ import gc
 import json
 import mmap
 import os
+import pickle
 import random
 import re
 import tempfile
@@ -139,6 +140,56 @@ def no_gc():
     finally:
         if was_on:
             gc.enable()
+
+
+def map_forked(fn, args: list) -> list:
+    """``[fn(a) for a in args]`` with ``fn(args[0])`` here and each other call in a forked child
+    process, all at once: CPU-bound Python work on several cores. Sequential where ``os.fork``
+    does not exist (Windows) or one core is all there is.
+
+    Each child's result comes back pickled through a pipe; an exception raised in a child is
+    raised here. fn must only compute (no threads, no shared files): the children copy this
+    process's memory and leave with ``os._exit``, running no clean-up of their own."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if len(args) < 2 or not hasattr(os, "fork") or (cores or 1) < 2:
+        return [fn(a) for a in args]
+    children = [_fork(fn, a) for a in args[1:]]  # (pid, read end of its pipe)
+    try:
+        results = [fn(args[0])]
+        for pid, fd in children:
+            with os.fdopen(fd, "rb", closefd=False) as f:
+                payload = f.read()
+            ok, value = pickle.loads(payload) if payload else (False, None)
+            if not ok:
+                raise value or RuntimeError(f"map_forked: child process {pid} died")
+            results.append(value)
+        return results
+    finally:
+        for pid, fd in children:  # (a closed pipe ends a child still writing: no hang)
+            os.close(fd)
+            os.waitpid(pid, 0)
+
+
+def _fork(fn, arg) -> tuple[int, int]:
+    """Start ``fn(arg)`` in a child process; returns (pid, read end of the result pipe)."""
+    read_end, write_end = os.pipe()
+    pid = os.fork()
+    if pid:
+        os.close(write_end)
+        return pid, read_end
+    try:  # the child: never returns into the parent's code
+        os.close(read_end)
+        try:
+            payload = pickle.dumps((True, fn(arg)), protocol=pickle.HIGHEST_PROTOCOL)
+        except BaseException as e:  # (sent back to be raised in the parent)
+            payload = pickle.dumps((False, RuntimeError(f"in a child process: {e!r}")))
+            if isinstance(e, Exception):
+                with contextlib.suppress(Exception):
+                    payload = pickle.dumps((False, e))
+        with os.fdopen(write_end, "wb") as f:
+            f.write(payload)
+    finally:
+        os._exit(0)
 
 
 def read_json(path: str | Path, what: str = "", expect: type | None = None):

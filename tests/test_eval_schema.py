@@ -14,6 +14,7 @@ import pytest
 
 from msf3d_minimal.eval import io, load_gt, load_submission, schema
 from msf3d_minimal.eval.cases import random_case
+from msf3d_minimal.utils import map_forked
 
 FIELDS = ("sample", "translation", "size", "rotation", "velocity", "label", "score", "attr",
           "num_pts")  # fmt: skip
@@ -37,8 +38,16 @@ def no_generic(monkeypatch):
     monkeypatch.setattr(io, "read_json", fail)
 
 
+@pytest.fixture(params=["one process", "two processes"])
+def processes(request, monkeypatch):
+    """Read submission files in one process, or (a size limit of 0 bytes) in two."""
+    if request.param == "two processes":
+        monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
+    return request.param
+
+
 @pytest.mark.parametrize("custom", [False, True])
-def test_typed_read_equals_generic_read(tmp_path, no_generic, custom):
+def test_typed_read_equals_generic_read(tmp_path, no_generic, custom, processes):
     gt, sub = random_case(7, num_samples=9, custom_split=custom)
     sub = copy.deepcopy(sub)
     tok = next(t for t, v in sub["results"].items() if len(v) >= 3)
@@ -46,7 +55,10 @@ def test_typed_read_equals_generic_read(tmp_path, no_generic, custom):
     sub["results"][tok][1]["extra_field"] = "ignored"
     sub["results"][tok][2]["translation"] = [1, 2, 3]  # JSON ints where floats belong
     (tmp_path / "gt.json").write_text(json.dumps(gt))  # bare NaN velocities, as written
-    (tmp_path / "sub.json").write_text(json.dumps(sub, indent=2))
+    text = json.dumps(sub, indent=2)
+    if processes == "two processes":  # (strict JSON: a null velocity is NaN too)
+        text = text.replace("NaN", "null")
+    (tmp_path / "sub.json").write_text(text)
     assert "NaN" in (tmp_path / "gt.json").read_text()
     g_file, g_dict = load_gt(tmp_path / "gt.json"), load_gt(gt)
     assert same_boxes(g_file.boxes, g_dict.boxes) and same_boxes(g_file.racks, g_dict.racks)
@@ -55,6 +67,7 @@ def test_typed_read_equals_generic_read(tmp_path, no_generic, custom):
         load_submission(sub, g_dict)  # fmt: skip
     assert same_boxes(p_file, p_dict) and m_file == m_dict
     assert p_file.num_pts.max() == 0 and (p_file.num_pts >= -1).all()
+    assert (schema.lazy_submission(tmp_path / "sub.json") is None) == (processes == "one process")
 
 
 def first_row(sub: dict, tok: str) -> int:
@@ -63,7 +76,7 @@ def first_row(sub: dict, tok: str) -> int:
     return sum(len(sub["results"][t]) for t in tokens[: tokens.index(tok)])
 
 
-def test_null_velocity_is_nan_on_both_paths(tmp_path, no_generic):
+def test_null_velocity_is_nan_on_both_paths(tmp_path, no_generic, processes):
     gt, sub = random_case(3, num_samples=4, pred_nan_velocity=0.0)
     sub = copy.deepcopy(sub)
     tok = next(t for t, v in sub["results"].items() if v)
@@ -90,8 +103,8 @@ def test_null_velocity_is_nan_on_both_paths(tmp_path, no_generic):
         ({"detection_score": "0.25"}, "field 'detection_score' is not numeric"),
     ],
 )
-def test_files_the_types_reject_get_the_generic_readers_error(tmp_path, change, message):
-    gt, sub = random_case(5, num_samples=4)
+def test_files_the_types_reject_get_the_generic_readers_error(tmp_path, change, message, processes):
+    gt, sub = random_case(5, num_samples=4, pred_nan_velocity=0.0)
     sub = copy.deepcopy(sub)
     tok = next(t for t, v in sub["results"].items() if v)
     sub["results"][tok][0].update(change)
@@ -134,8 +147,8 @@ def test_bare_nan_inside_a_string_is_not_taken_for_a_number(tmp_path):
     assert g.meta["note"] == "NaN inside a string" and same_boxes(g.boxes, load_gt(gt).boxes)
 
 
-def test_out_of_range_num_pts_is_named(tmp_path):
-    gt, sub = random_case(5, num_samples=3)
+def test_out_of_range_num_pts_is_named(tmp_path, processes):
+    gt, sub = random_case(5, num_samples=3, pred_nan_velocity=0.0)
     sub = copy.deepcopy(sub)
     tok = next(t for t, v in sub["results"].items() if v)
     sub["results"][tok][0]["num_pts"] = 10**30
@@ -144,8 +157,51 @@ def test_out_of_range_num_pts_is_named(tmp_path):
         load_submission(tmp_path / "sub.json", load_gt(gt))
 
 
+def test_two_processes_read_one_half_each(tmp_path, monkeypatch, no_generic):
+    gt, sub = random_case(6, num_samples=40, pred_nan_velocity=0.0)
+    path = tmp_path / "sub.json"
+    path.write_text(json.dumps(sub))
+    calls = []
+
+    def spy(fn, halves):
+        out = map_forked(fn, halves)
+        calls.append((halves, out))
+        return out
+
+    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
+    monkeypatch.setattr(io, "map_forked", spy)
+    g = load_gt(gt)
+    boxes, meta = load_submission(path, g)
+    [(halves, out)] = calls
+    assert halves[0] + halves[1] == list(sub["results"]) and min(map(len, halves)) >= 15
+    assert [len(h.tokens) for h in out] == [len(h) for h in halves]
+    assert same_boxes(boxes, load_submission(sub, g)[0]) and meta == sub["meta"]
+
+
+def test_two_processes_with_one_sample(tmp_path, monkeypatch, no_generic):
+    gt, sub = random_case(6, num_samples=1, pred_nan_velocity=0.0)
+    (tmp_path / "sub.json").write_text(json.dumps(sub))
+    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
+    g = load_gt(gt)
+    assert same_boxes(load_submission(tmp_path / "sub.json", g)[0], load_submission(sub, g)[0])
+
+
+def test_submission_with_bare_nan_is_read_when_two_processes_would_be_used(
+    tmp_path, monkeypatch, no_generic
+):
+    gt, sub = random_case(3, num_samples=4, pred_nan_velocity=0.5)
+    (tmp_path / "sub.json").write_text(json.dumps(sub))  # bare NaN: not strict JSON
+    assert "NaN" in (tmp_path / "sub.json").read_text()
+    assert schema.lazy_submission(tmp_path / "sub.json") is None  # -> one process, NaN as null
+    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
+    g = load_gt(gt)
+    assert same_boxes(load_submission(tmp_path / "sub.json", g)[0], load_submission(sub, g)[0])
+
+
 def test_unreadable_files_decode_to_none(tmp_path):
     (tmp_path / "empty.json").write_bytes(b"")
     (tmp_path / "list.json").write_text("[1, 2]")
     for name in ("empty.json", "list.json", "missing.json"):
         assert schema.decode(tmp_path / name, schema.Submission) is None
+        assert schema.lazy_submission(tmp_path / name) is None
+    assert schema.decode_predictions({"t": b'[{"sample_token": "t"}]'}, ["t"]) is None

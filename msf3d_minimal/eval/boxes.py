@@ -7,7 +7,7 @@ sample, each sample's boxes in list order), since that order decides score ties.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -43,6 +43,17 @@ class BoxSet:
             self.tokens, self.sample[m], self.translation[m], self.size[m], self.rotation[m],
             self.velocity[m], self.label[m], self.score[m], self.attr[m], self.num_pts[m],
         )  # fmt: skip
+
+    @staticmethod
+    def concat(parts: list[BoxSet]) -> BoxSet:
+        """The rows of ``parts`` in order, as one BoxSet over their joined sample lists."""
+        first_sample = np.cumsum([0] + [len(p.tokens) for p in parts[:-1]])
+        columns = [f.name for f in fields(BoxSet)][2:]  # (after tokens, sample)
+        return BoxSet(
+            [t for p in parts for t in p.tokens],
+            np.concatenate([p.sample + s for p, s in zip(parts, first_sample)]),
+            *(np.concatenate([getattr(p, c) for p in parts]) for c in columns),
+        )
 
 
 @dataclass

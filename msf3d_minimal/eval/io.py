@@ -11,7 +11,10 @@ A file is read in up to three tries, each only when the one before fails: (1) de
 the file's types (`schema`: one C struct per box, fields already of the right types), the
 numbers then copied column by column; (2) parsed as plain JSON, every box at once (C-level
 passes over the dicts, numpy for the numbers and checks); (3) the boxes checked one by one, to
-name the first bad box (`_read`). A 72 MB submission is read in about 0.3 s by (1).
+name the first bad box (`_read`). A submission file of 8 MB or more is read by (1) on two CPU
+cores: its samples' lists are first split off undecoded, then each half is decoded by its own
+process (one forked), a few samples at a time (`_read_in_chunks`); a 72 MB file takes 0.19 s
+instead of 0.26 s, the whole CLI run 0.38 s instead of 0.48 s (2 cores).
 
 Departures from the official loader (nuscenes-devkit 1.2.0), all stricter, never different
 numbers on valid input: a missing ``detection_score`` is an error (the devkit defaults the
@@ -37,7 +40,7 @@ from msf3d_minimal.constants import ATTRIBUTES, CLASS_INDEX, CLASSES, MAX_BOXES_
 from msf3d_minimal.errors import InputValueError
 from msf3d_minimal.eval import schema
 from msf3d_minimal.eval.boxes import BoxSet, GroundTruth
-from msf3d_minimal.utils import no_gc, read_json
+from msf3d_minimal.utils import map_forked, no_gc, read_json
 
 GEOMETRY = {"translation": 3, "size": 3, "rotation": 4, "velocity": 2}  # field -> width
 FINITE = ("translation", "size", "rotation")  # velocity may be NaN
@@ -45,6 +48,8 @@ ATTR_INDEX = {"": -1, **{name: i for i, name in enumerate(ATTRIBUTES)}}  # '' ->
 NAMES = {"detection_name": CLASS_INDEX, "attribute_name": ATTR_INDEX}  # field -> code of a name
 ALLOWED = {"detection_name": list(CLASSES), "attribute_name": ["", *ATTRIBUTES]}
 NOT_NUMBERS = (str, bool, np.bool_)  # numpy would read "1.5" and True as numbers
+TWO_CORES_FROM_BYTES = 8 << 20  # submissions this large are read by two processes (CLI timing)
+CHUNK_SAMPLES = 16  # samples decoded at a time by `_read_in_chunks`
 
 
 def _only(values: list, integers: bool = False) -> bool:
@@ -136,6 +141,9 @@ def _check_fields(at: str, b, keys) -> None:
             continue
         if not _only(v if width else [v]):
             raise InputValueError(f"{at} field '{key}' is not numeric: {v!r}")
+        # (orjson reads integers past 64 bits as floats: 10**30 in a file is 1e+30 here)
+        if key == "num_pts" and isinstance(v, float) and v.is_integer() and abs(v) >= 2**63:
+            raise InputValueError(f"{at} field 'num_pts' is out of range: {v!r}")
         if key == "num_pts" and not _only([v], integers=True):
             raise InputValueError(f"{at} field 'num_pts' must be an integer: {v!r}")
         try:
@@ -334,12 +342,47 @@ def load_submission(results: dict | str | Path, gt: GroundTruth) -> tuple[BoxSet
     bad value, is read again as plain JSON, whose checks name the problem.
     """
     with no_gc():  # also while the parsed file is freed: the collector would scan all of it
-        if isinstance(results, (str, Path)):
-            return _typed_first(results, schema.Submission, partial(_load_submission, gt))
-        return _load_submission(gt, results, "submission")
+        if not isinstance(results, (str, Path)):
+            return _load_submission(gt, results, "submission")
+        large = Path(results).is_file() and Path(results).stat().st_size >= TWO_CORES_FROM_BYTES
+        out = _read_on_two_cores(results, gt) if large else None
+        return out or _typed_first(results, schema.Submission, partial(_load_submission, gt))
 
 
-def _load_submission(gt: GroundTruth, data, where: str, typed: bool = False):
+def _read_on_two_cores(path, gt: GroundTruth):
+    """`load_submission` of a large file, its samples decoded in two processes at once (None:
+    the file is not exactly of the types, to be read again as `_typed_first` does)."""
+    lazy = schema.lazy_submission(path)
+    if lazy is None:
+        return None
+    return _load_submission(gt, lazy, str(path), typed=True, read_boxes=_boxes_from_texts)
+
+
+def _boxes_from_texts(texts: dict, tokens: list, where: str, typed=True) -> BoxSet | None:
+    """`boxes_from_results` on ``{token: undecoded list}`` (`schema.lazy_submission`): the
+    samples cut in two halves of equal text, one read here, the other by a forked process."""
+    ends = np.cumsum([len(texts[t]) for t in tokens])
+    cut = int(np.searchsorted(ends, ends[-1] / 2)) + 1 if tokens else 0
+    halves = map_forked(partial(_read_in_chunks, texts, where=where), [tokens[:cut], tokens[cut:]])
+    return None if any(h is None for h in halves) else BoxSet.concat(halves)
+
+
+def _read_in_chunks(texts: dict, tokens: list, where: str) -> BoxSet | None:
+    """The boxes of ``tokens``, decoded `CHUNK_SAMPLES` samples at a time: each chunk's Python
+    objects are freed before the next is decoded, so the memory is reused (fresh memory must be
+    faulted in page by page, a third of the decode time of a whole 72 MB file on a VM)."""
+    parts = []
+    for i in range(0, max(len(tokens), 1), CHUNK_SAMPLES):
+        chunk = tokens[i : i + CHUNK_SAMPLES]
+        lists = schema.decode_predictions(texts, chunk)
+        boxes = None if lists is None else boxes_from_results(lists, chunk, where, typed=True)
+        if boxes is None:
+            return None
+        parts.append(boxes)
+    return BoxSet.concat(parts)
+
+
+def _load_submission(gt: GroundTruth, data, where: str, typed=False, read_boxes=None):
     _need(data, ("results", "meta"), where)
     res = data["results"]
     if not isinstance(data["meta"], dict):  # (meta: null used to surface as a TypeError)
@@ -347,7 +390,7 @@ def _load_submission(gt: GroundTruth, data, where: str, typed: bool = False):
     if not isinstance(res, dict):
         raise InputValueError(f"{where}: 'results' must be an object {{sample_token: [boxes]}}")
     tokens = _sample_tokens(res, gt, where)
-    boxes = boxes_from_results(res, tokens, where, typed=typed)
+    boxes = (read_boxes or boxes_from_results)(res, tokens, where, typed=typed)
     if boxes is None:  # (typed only)
         return None
     # rows stay in the submission's order; sample indices point into the GT's token list

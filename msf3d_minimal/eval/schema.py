@@ -59,7 +59,17 @@ class GTFile(msgspec.Struct):
     samples: dict[str, Any]  # token -> {ego_translation, bike_racks}: small, kept as JSON
 
 
-_DECODERS = {Submission: msgspec.json.Decoder(Submission), GTFile: msgspec.json.Decoder(GTFile)}
+class LazySubmission(msgspec.Struct):
+    """A submission with each sample's list of boxes left as its JSON text (decode_predictions)."""
+
+    meta: Any
+    results: dict[str, msgspec.Raw]
+
+
+_DECODERS = {
+    kind: msgspec.json.Decoder(kind)
+    for kind in (Submission, GTFile, LazySubmission, list[Prediction])
+}
 
 
 def decode(path: str | Path, kind: type) -> dict | None:
@@ -75,6 +85,30 @@ def decode(path: str | Path, kind: type) -> dict | None:
     except (OSError, ValueError, RecursionError, msgspec.DecodeError):  # (empty: ValueError)
         return None
     return None if data is None else {f: getattr(data, f) for f in kind.__struct_fields__}
+
+
+def lazy_submission(path: str | Path) -> dict | None:
+    """The submission at ``path`` as a dict of its top-level fields, each ``results[token]`` the
+    undecoded text of that sample's list (read by `decode_predictions`; the texts point into the
+    file mapped into memory, unmapped when the last of them is freed); None when the file is
+    not a JSON object of that shape or not strict JSON (e.g. bare NaN)."""
+    try:
+        with open(path, "rb") as f:
+            text = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        data = _DECODERS[LazySubmission].decode(text)
+    except (OSError, ValueError, RecursionError, msgspec.DecodeError):  # (empty: ValueError)
+        return None
+    return {"meta": data.meta, "results": data.results}
+
+
+def decode_predictions(texts: dict, tokens: list) -> dict | None:
+    """``{token: [Prediction]}`` for the undecoded lists ``texts[token]`` (`lazy_submission`);
+    None if one is not a list of predictions of the types."""
+    decode = _DECODERS[list[Prediction]].decode
+    try:
+        return {t: decode(texts[t]) for t in tokens}
+    except (msgspec.DecodeError, RecursionError):
+        return None
 
 
 def _decode_bare_nan(text: bytes, kind: type):
