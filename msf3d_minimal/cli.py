@@ -25,6 +25,24 @@ def add_runtime_options(p: argparse.ArgumentParser, devices=(), default_device=N
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def add_dataset_options(
+    p: argparse.ArgumentParser, dataroot=None, version="v1.0-synthetic", split="val"
+) -> None:
+    """``--dataroot`` (required when ``dataroot`` is None), ``--version`` (None: the one
+    ``v1.0-*`` table folder) and ``--split`` (None: every sample): the dataset a command reads."""
+
+    def default(value, none_means: str) -> str:
+        return f"(default: {none_means})" if value is None else "(default: %(default)s)"
+
+    p.add_argument("--dataroot", default=dataroot, required=dataroot is None,
+                   help="nuScenes-format dataset folder" + ("" if dataroot is None else
+                                                             " (default: %(default)s)"))  # fmt: skip
+    p.add_argument("--version", default=version,
+                   help=f"table folder, e.g. v1.0-mini {default(version, 'the one v1.0-* folder')}")  # fmt: skip
+    p.add_argument("--split", default=split,
+                   help=f"official split or splits.json name {default(split, 'every sample')}")  # fmt: skip
+
+
 def apply_runtime_options(args: argparse.Namespace) -> None:
     """Set ``--threads``; refuse ``--threads`` below 1 and ``--device cuda`` on a machine
     without CUDA (InputValueError)."""

@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from msf3d_minimal.cli import add_runtime_options
+from msf3d_minimal.cli import add_dataset_options, add_runtime_options
 from msf3d_minimal.constants import CLASSES
 from msf3d_minimal.errors import InputFileNotFoundError, add_debug_option, command_main
 from msf3d_minimal.utils import atomic_write_text, check_writable_dir, seed_everything
@@ -274,9 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="outputs/demo",
         help="output folder (default outputs/demo); an earlier demo's files there are replaced",
     )
-    p.add_argument("--dataroot", default=str(DATA_SAMPLES), help="dataset (default data_samples)")
-    p.add_argument("--version", default=None, help="table folder (default: the one v1.0-*)")
-    p.add_argument("--split", default="val", help="split to evaluate (default val)")
+    add_dataset_options(p, dataroot=str(DATA_SAMPLES), version=None)
     p.add_argument(
         "--checkpoint",
         default=str(CHECKPOINT),

@@ -433,7 +433,7 @@ def to_json(results: dict) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from msf3d_minimal.cli import add_runtime_options
+    from msf3d_minimal.cli import add_dataset_options, add_runtime_options
 
     p = argparse.ArgumentParser(
         prog="msf3d miniature",
@@ -448,9 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a model to analyse, e.g. fusion=data_samples/checkpoints/tiny_fusion.pt "
         "(repeatable; NAME labels its column)",
     )
-    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
-    p.add_argument("--version", default="v1.0-synthetic", help="table folder, e.g. v1.0-mini")
-    p.add_argument("--split", default="val", help="split name (default: val)")
+    add_dataset_options(p)
     p.add_argument("--out", required=True, help="results JSON to write")
     p.add_argument(
         "--queries",

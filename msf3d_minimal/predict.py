@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-from msf3d_minimal.cli import add_runtime_options, check_output_file
+from msf3d_minimal.cli import add_dataset_options, add_runtime_options, check_output_file
 from msf3d_minimal.constants import MODALITY_BRANCHES
 from msf3d_minimal.errors import add_debug_option, command_main
 from msf3d_minimal.eval.export import write_submission
@@ -157,9 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(the checkpoint holds its config).",
     )
     p.add_argument("--checkpoint", required=True, help="checkpoint written by train (or final.pt)")
-    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
-    p.add_argument("--version", default="v1.0-synthetic", help="table folder, e.g. v1.0-mini")
-    p.add_argument("--split", default=None, help="split name (default: every sample)")
+    add_dataset_options(p, split=None)
     p.add_argument("--out", required=True, help="submission JSON to write")
     p.add_argument(
         "--all-layers",

@@ -225,7 +225,7 @@ def write_outputs(result: dict, out_dir) -> list:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from msf3d_minimal.cli import add_runtime_options
+    from msf3d_minimal.cli import add_dataset_options, add_runtime_options
 
     width = max(map(len, FAULTS))
     listing = "\n".join(f"  {n:<{width}}  {s.level_text}; default levels "
@@ -244,9 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             flag, action="append", required=True, metavar=metavar, help=f"{text}; repeatable"
         )
-    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
-    p.add_argument("--version", default="v1.0-synthetic", help="table folder, e.g. v1.0-mini")
-    p.add_argument("--split", default="val", help="split name (default: val)")
+    add_dataset_options(p)
     p.add_argument("--out", required=True, help="folder for the JSON, markdown and plot")
     p.add_argument("--seed", type=int, default=0, help="seed of the faults' random draws")
     p.add_argument("--max-samples", type=int, default=None,

@@ -62,7 +62,7 @@ from msf3d_minimal.checkpoint import (
     set_rng_state,
     unwrap,
 )
-from msf3d_minimal.cli import add_runtime_options, apply_overrides
+from msf3d_minimal.cli import add_dataset_options, add_runtime_options, apply_overrides
 from msf3d_minimal.config import PRESETS, Config, preset
 from msf3d_minimal.constants import MODALITY_BRANCHES
 from msf3d_minimal.data.augment import augment_batch
@@ -604,9 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="msf3d train",
         description="Train an MSF3DDETR model (single process, or several under torchrun).",
     )
-    p.add_argument("--dataroot", required=True, help="nuScenes-format dataset folder")
-    p.add_argument("--version", default="v1.0-synthetic", help="table folder name, e.g. v1.0-mini")
-    p.add_argument("--split", default="train", help="training split (official name or splits.json)")
+    add_dataset_options(p, split="train")
     p.add_argument("--val-split", default=None, help="evaluate on this split after every epoch")
     p.add_argument("--out", required=True, help="run folder: latest.pt, final.pt, history.json")
     p.add_argument("--preset", default="tiny", choices=sorted(PRESETS), help="config preset")
