@@ -338,8 +338,10 @@ def load_submission(results: dict | str | Path, gt: GroundTruth) -> tuple[BoxSet
     Custom split: samples are taken in the GT's order, extra tokens ignored, a missing one is an
     error (as the devkit's load_prediction_of_sample_tokens).
 
-    A file is first decoded against its types (`schema`); one they do not describe, or with a
-    bad value, is read again as plain JSON, whose checks name the problem.
+    A file is first decoded against its types (`schema`), on two CPU cores when it holds 8 MB
+    or more (the second half of its samples in a forked child process, `utils.map_forked`);
+    one they do not describe, or with a bad value, is read again as plain JSON, whose checks
+    name the problem.
     """
     with no_gc():  # also while the parsed file is freed: the collector would scan all of it
         if not isinstance(results, (str, Path)):

@@ -15,7 +15,8 @@ each a fresh process:
   written from the same database beforehand (untimed, as training writes it once), and
   ``python -m msf3d_minimal.eval`` in database mode.
 Wall seconds and CPU seconds (user + sys of the child) are both printed: on a loaded machine the
-wall time mostly measures waiting for a core, the CPU time the work. Each side takes the best of
+wall time mostly measures waiting for a core, the CPU time the work (ours reads a submission of
+8 MB or more on two cores, so its CPU time is above its wall time). Each side takes the best of
 N runs; every output is compared with the devkit's (max abs difference, eval_time aside).
 """
 
