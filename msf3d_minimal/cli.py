@@ -26,21 +26,22 @@ def add_runtime_options(p: argparse.ArgumentParser, devices=(), default_device=N
 
 
 def add_dataset_options(
-    p: argparse.ArgumentParser, dataroot=None, version="v1.0-synthetic", split="val"
+    p: argparse.ArgumentParser,
+    dataroot=None,
+    version="v1.0-synthetic",
+    split="val",
+    split_role: str = "split",
 ) -> None:
     """``--dataroot`` (required when ``dataroot`` is None), ``--version`` (None: the one
-    ``v1.0-*`` table folder) and ``--split`` (None: every sample): the dataset a command reads."""
-
-    def default(value, none_means: str) -> str:
-        return f"(default: {none_means})" if value is None else "(default: %(default)s)"
-
+    ``v1.0-*`` table folder) and ``--split`` (None: every sample; ``split_role`` says what it
+    is for): the dataset a command reads."""
+    shown = "(default: %(default)s)"
     p.add_argument("--dataroot", default=dataroot, required=dataroot is None,
-                   help="nuScenes-format dataset folder" + ("" if dataroot is None else
-                                                             " (default: %(default)s)"))  # fmt: skip
-    p.add_argument("--version", default=version,
-                   help=f"table folder, e.g. v1.0-mini {default(version, 'the one v1.0-* folder')}")  # fmt: skip
-    p.add_argument("--split", default=split,
-                   help=f"official split or splits.json name {default(split, 'every sample')}")  # fmt: skip
+                   help="nuScenes-format dataset folder" + ("" if dataroot is None else " " + shown))  # fmt: skip
+    p.add_argument("--version", default=version, help="table folder, e.g. v1.0-mini "
+                   + ("(default: the one v1.0-* folder)" if version is None else shown))  # fmt: skip
+    p.add_argument("--split", default=split, help=f"{split_role}: official or splits.json name "
+                   + ("(default: every sample)" if split is None else shown))  # fmt: skip
 
 
 def apply_runtime_options(args: argparse.Namespace) -> None:

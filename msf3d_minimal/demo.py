@@ -274,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="outputs/demo",
         help="output folder (default outputs/demo); an earlier demo's files there are replaced",
     )
-    add_dataset_options(p, dataroot=str(DATA_SAMPLES), version=None)
+    add_dataset_options(p, dataroot=str(DATA_SAMPLES), version=None, split_role="split to evaluate")
     p.add_argument(
         "--checkpoint",
         default=str(CHECKPOINT),

@@ -604,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="msf3d train",
         description="Train an MSF3DDETR model (single process, or several under torchrun).",
     )
-    add_dataset_options(p, split="train")
+    add_dataset_options(p, split="train", split_role="training split")
     p.add_argument("--val-split", default=None, help="evaluate on this split after every epoch")
     p.add_argument("--out", required=True, help="run folder: latest.pt, final.pt, history.json")
     p.add_argument("--preset", default="tiny", choices=sorted(PRESETS), help="config preset")

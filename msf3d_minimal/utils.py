@@ -11,6 +11,7 @@ import pickle
 import random
 import re
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -145,23 +146,32 @@ def no_gc():
 def map_forked(fn, args: list) -> list:
     """``[fn(a) for a in args]`` with ``fn(args[0])`` here and each other call in a forked child
     process, all at once: CPU-bound Python work on several cores. Sequential where ``os.fork``
-    does not exist (Windows) or one core is all there is.
+    does not exist (Windows) or this process may use one core only (its CPU affinity; a cgroup
+    quota is not seen, there the children just take turns).
 
     Each child's result comes back pickled through a pipe; an exception raised in a child is
-    raised here. fn must only compute (no threads, no shared files): the children copy this
-    process's memory and leave with ``os._exit``, running no clean-up of their own."""
+    raised here, a child that died without a result is a ChildProcessError. fn must only compute
+    (no threads, no shared files): the children copy this process's memory and leave with
+    ``os._exit``, running no clean-up of their own."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     if len(args) < 2 or not hasattr(os, "fork") or (cores or 1) < 2:
         return [fn(a) for a in args]
-    children = [_fork(fn, a) for a in args[1:]]  # (pid, read end of its pipe)
+    children = []  # (pid, read end of its result pipe)
     try:
+        for a in args[1:]:
+            children.append(_fork(fn, a))
         results = [fn(args[0])]
         for pid, fd in children:
             with os.fdopen(fd, "rb", closefd=False) as f:
                 payload = f.read()
-            ok, value = pickle.loads(payload) if payload else (False, None)
+            if not payload:
+                raise ChildProcessError(f"map_forked: child process {pid} died without a result")
+            try:
+                ok, value = pickle.loads(payload)
+            except Exception as e:  # (an exception that pickles but cannot be rebuilt)
+                raise RuntimeError(f"map_forked: child process {pid}: {e!r}") from None
             if not ok:
-                raise value or RuntimeError(f"map_forked: child process {pid} died")
+                raise value
             results.append(value)
         return results
     finally:
@@ -173,7 +183,15 @@ def map_forked(fn, args: list) -> list:
 def _fork(fn, arg) -> tuple[int, int]:
     """Start ``fn(arg)`` in a child process; returns (pid, read end of the result pipe)."""
     read_end, write_end = os.pipe()
-    pid = os.fork()
+    try:
+        with warnings.catch_warnings():  # Python >= 3.12 warns of forking with threads running
+            # (numpy's BLAS pool): the child runs no code that waits on another thread's lock
+            warnings.filterwarnings("ignore", "This process .* fork", DeprecationWarning)
+            pid = os.fork()
+    except BaseException:
+        os.close(read_end)
+        os.close(write_end)
+        raise
     if pid:
         os.close(write_end)
         return pid, read_end
@@ -183,9 +201,8 @@ def _fork(fn, arg) -> tuple[int, int]:
             payload = pickle.dumps((True, fn(arg)), protocol=pickle.HIGHEST_PROTOCOL)
         except BaseException as e:  # (sent back to be raised in the parent)
             payload = pickle.dumps((False, RuntimeError(f"in a child process: {e!r}")))
-            if isinstance(e, Exception):
-                with contextlib.suppress(Exception):
-                    payload = pickle.dumps((False, e))
+            with contextlib.suppress(Exception):
+                payload = pickle.dumps((False, e))
         with os.fdopen(write_end, "wb") as f:
             f.write(payload)
     finally:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import re
 
 import numpy as np
@@ -40,10 +41,27 @@ def no_generic(monkeypatch):
 
 @pytest.fixture(params=["one process", "two processes"])
 def processes(request, monkeypatch):
-    """Read submission files in one process, or (a size limit of 0 bytes) in two."""
+    """Read submission files in one process, or (a size limit of 0 bytes) in two; returns the
+    mode and the list of what each two-process reading gave (None: it fell back)."""
+    reads = []
     if request.param == "two processes":
         monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
-    return request.param
+        real = io._read_on_two_cores
+        monkeypatch.setattr(
+            io, "_read_on_two_cores", lambda *a: reads.append(real(*a)) or reads[-1]
+        )
+    return request.param, reads
+
+
+def read_by_two(processes) -> bool:
+    """Whether every file was read by two processes (none fell back) in that mode."""
+    mode, reads = processes
+    return mode == "one process" or (len(reads) > 0 and all(r is not None for r in reads))
+
+
+def fell_back(processes) -> bool:
+    mode, reads = processes
+    return mode == "one process" or (len(reads) > 0 and all(r is None for r in reads))
 
 
 @pytest.mark.parametrize("custom", [False, True])
@@ -56,7 +74,7 @@ def test_typed_read_equals_generic_read(tmp_path, no_generic, custom, processes)
     sub["results"][tok][2]["translation"] = [1, 2, 3]  # JSON ints where floats belong
     (tmp_path / "gt.json").write_text(json.dumps(gt))  # bare NaN velocities, as written
     text = json.dumps(sub, indent=2)
-    if processes == "two processes":  # (strict JSON: a null velocity is NaN too)
+    if processes[0] == "two processes":  # (strict JSON: a null velocity is NaN too)
         text = text.replace("NaN", "null")
     (tmp_path / "sub.json").write_text(text)
     assert "NaN" in (tmp_path / "gt.json").read_text()
@@ -67,7 +85,8 @@ def test_typed_read_equals_generic_read(tmp_path, no_generic, custom, processes)
         load_submission(sub, g_dict)  # fmt: skip
     assert same_boxes(p_file, p_dict) and m_file == m_dict
     assert p_file.num_pts.max() == 0 and (p_file.num_pts >= -1).all()
-    assert (schema.lazy_submission(tmp_path / "sub.json") is None) == (processes == "one process")
+    # (a custom split's file has a sample outside the split: read by one process)
+    assert fell_back(processes) if custom else read_by_two(processes)
 
 
 def first_row(sub: dict, tok: str) -> int:
@@ -87,7 +106,7 @@ def test_null_velocity_is_nan_on_both_paths(tmp_path, no_generic, processes):
     assert same_boxes(boxes, load_submission(sub, g)[0])
     row = first_row(sub, tok)
     assert math.isnan(boxes.velocity[row, 0]) and boxes.velocity[row, 1] == 1.0
-    assert np.isnan(boxes.velocity).sum() == 1
+    assert np.isnan(boxes.velocity).sum() == 1 and read_by_two(processes)
 
 
 @pytest.mark.parametrize(
@@ -116,7 +135,7 @@ def test_files_the_types_reject_get_the_generic_readers_error(tmp_path, change, 
         load_submission(sub, g)
     with pytest.raises(ValueError) as f:  # the same error from the file
         load_submission(path, g)
-    assert str(f.value).replace(str(path), "submission") == str(d.value)
+    assert str(f.value).replace(str(path), "submission") == str(d.value) and fell_back(processes)
 
 
 def test_gt_file_with_a_bad_value_gets_the_generic_readers_error(tmp_path):
@@ -155,6 +174,7 @@ def test_out_of_range_num_pts_is_named(tmp_path, processes):
     (tmp_path / "sub.json").write_text(json.dumps(sub))
     with pytest.raises(ValueError, match=f"box 0 of sample {tok} field 'num_pts' is out of range"):
         load_submission(tmp_path / "sub.json", load_gt(gt))
+    assert fell_back(processes)
 
 
 def test_two_processes_read_one_half_each(tmp_path, monkeypatch, no_generic):
@@ -176,6 +196,37 @@ def test_two_processes_read_one_half_each(tmp_path, monkeypatch, no_generic):
     assert halves[0] + halves[1] == list(sub["results"]) and min(map(len, halves)) >= 15
     assert [len(h.tokens) for h in out] == [len(h) for h in halves]
     assert same_boxes(boxes, load_submission(sub, g)[0]) and meta == sub["meta"]
+
+
+@pytest.mark.parametrize("extra_sample", [False, True])
+def test_box_limit_is_checked_on_both_paths(tmp_path, processes, extra_sample):
+    gt, sub = random_case(6, num_samples=3, pred_nan_velocity=0.0)
+    sub = copy.deepcopy(sub)
+    tok = next(t for t, v in sub["results"].items() if v)
+    sub["results"][tok] = sub["results"][tok][:1] * 501
+    if extra_sample:  # (then the sample set is wrong too: the box limit is said first)
+        sub["results"]["not_in_gt"] = []
+    (tmp_path / "sub.json").write_text(json.dumps(sub))
+    with pytest.raises(ValueError, match=f"sample {tok} has 501 boxes; at most 500"):
+        load_submission(tmp_path / "sub.json", load_gt(gt))
+    assert fell_back(processes)
+
+
+def test_a_dead_child_process_means_one_process_reads(tmp_path, monkeypatch, no_generic):
+    gt, sub = random_case(6, num_samples=6, pred_nan_velocity=0.0)
+    (tmp_path / "sub.json").write_text(json.dumps(sub))
+    parent, real = os.getpid(), io._read_in_chunks
+
+    def die_in_child(*args, **kwargs):
+        if os.getpid() != parent:
+            os._exit(3)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
+    monkeypatch.setattr(io, "_read_in_chunks", die_in_child)
+    assert io._read_on_two_cores(tmp_path / "sub.json", load_gt(gt)) is None
+    g = load_gt(gt)
+    assert same_boxes(load_submission(tmp_path / "sub.json", g)[0], load_submission(sub, g)[0])
 
 
 def test_two_processes_with_one_sample(tmp_path, monkeypatch, no_generic):

@@ -41,6 +41,32 @@ def test_a_childs_exception_is_raised_here(monkeypatch):
         utils.map_forked(fail_on_odd, [1, 2])
 
 
+def exit_in_child(parent):
+    if os.getpid() != parent:
+        os._exit(1)
+    return parent
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="os.fork is POSIX only")
+def test_a_child_that_dies_is_a_child_process_error(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    with pytest.raises(ChildProcessError, match="died without a result"):
+        utils.map_forked(exit_in_child, [os.getpid(), os.getpid()])
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="os.fork is POSIX only")
+def test_keyboard_interrupt_in_a_child_is_raised_as_itself(monkeypatch):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    with pytest.raises(KeyboardInterrupt):
+        utils.map_forked(interrupt_in_child, [os.getpid(), os.getpid()])
+
+
+def interrupt_in_child(parent):
+    if os.getpid() != parent:
+        raise KeyboardInterrupt
+    return parent
+
+
 @pytest.mark.parametrize("cores", [1, 2])
 def test_without_fork_or_with_one_core_the_calls_run_here(monkeypatch, cores):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)), raising=False)

@@ -46,7 +46,9 @@ class BoxSet:
 
     @staticmethod
     def concat(parts: list[BoxSet]) -> BoxSet:
-        """The rows of ``parts`` in order, as one BoxSet over their joined sample lists."""
+        """The rows of ``parts`` (at least one) in order, as one BoxSet over their joined
+        sample lists."""
+        assert parts, "BoxSet.concat needs at least one part"
         first_sample = np.cumsum([0] + [len(p.tokens) for p in parts[:-1]])
         columns = [f.name for f in fields(BoxSet)][2:]  # (after tokens, sample)
         return BoxSet(

@@ -11,10 +11,11 @@ A file is read in up to three tries, each only when the one before fails: (1) de
 the file's types (`schema`: one C struct per box, fields already of the right types), the
 numbers then copied column by column; (2) parsed as plain JSON, every box at once (C-level
 passes over the dicts, numpy for the numbers and checks); (3) the boxes checked one by one, to
-name the first bad box (`_read`). A submission file of 8 MB or more is read by (1) on two CPU
-cores: its samples' lists are first split off undecoded, then each half is decoded by its own
-process (one forked), a few samples at a time (`_read_in_chunks`); a 72 MB file takes 0.19 s
-instead of 0.26 s, the whole CLI run 0.38 s instead of 0.48 s (2 cores).
+name the first bad box (`_read`). A large submission file (`TWO_CORES_FROM_BYTES`) is read by
+(1) on two CPU cores: its samples' lists are first split off undecoded, then each half is
+decoded by its own process (one forked), a few samples at a time (`_read_in_chunks`); a 72 MB
+file takes 0.19 s instead of 0.26 s, the whole CLI run 0.38 s instead of 0.48 s (2 cores). Any
+problem sends the file to the one-process reading, so errors are the same on both.
 
 Departures from the official loader (nuscenes-devkit 1.2.0), all stricter, never different
 numbers on valid input: a missing ``detection_score`` is an error (the devkit defaults the
@@ -48,7 +49,7 @@ ATTR_INDEX = {"": -1, **{name: i for i, name in enumerate(ATTRIBUTES)}}  # '' ->
 NAMES = {"detection_name": CLASS_INDEX, "attribute_name": ATTR_INDEX}  # field -> code of a name
 ALLOWED = {"detection_name": list(CLASSES), "attribute_name": ["", *ATTRIBUTES]}
 NOT_NUMBERS = (str, bool, np.bool_)  # numpy would read "1.5" and True as numbers
-TWO_CORES_FROM_BYTES = 8 << 20  # submissions this large are read by two processes (CLI timing)
+TWO_CORES_FROM_BYTES = 8 << 20  # (a fresh process reads 11 MB in 35 ms on two, 41 on one core)
 CHUNK_SAMPLES = 16  # samples decoded at a time by `_read_in_chunks`
 
 
@@ -141,7 +142,8 @@ def _check_fields(at: str, b, keys) -> None:
             continue
         if not _only(v if width else [v]):
             raise InputValueError(f"{at} field '{key}' is not numeric: {v!r}")
-        # (orjson reads integers past 64 bits as floats: 10**30 in a file is 1e+30 here)
+        # (orjson reads integers past 64 bits as floats: 10**30 in a file is 1e+30 here, so a
+        # float literal that large is 'out of range' too, and the message shows orjson's value)
         if key == "num_pts" and isinstance(v, float) and v.is_integer() and abs(v) >= 2**63:
             raise InputValueError(f"{at} field 'num_pts' is out of range: {v!r}")
         if key == "num_pts" and not _only([v], integers=True):
@@ -338,10 +340,10 @@ def load_submission(results: dict | str | Path, gt: GroundTruth) -> tuple[BoxSet
     Custom split: samples are taken in the GT's order, extra tokens ignored, a missing one is an
     error (as the devkit's load_prediction_of_sample_tokens).
 
-    A file is first decoded against its types (`schema`), on two CPU cores when it holds 8 MB
-    or more (the second half of its samples in a forked child process, `utils.map_forked`);
-    one they do not describe, or with a bad value, is read again as plain JSON, whose checks
-    name the problem.
+    A file is first decoded against its types (`schema`), on two CPU cores when it is large
+    (`TWO_CORES_FROM_BYTES`; the second half of its samples in a forked child process,
+    `utils.map_forked`); one they do not describe, or with a bad value, is read again as plain
+    JSON, whose checks name the problem.
     """
     with no_gc():  # also while the parsed file is freed: the collector would scan all of it
         if not isinstance(results, (str, Path)):
@@ -357,12 +359,19 @@ def _read_on_two_cores(path, gt: GroundTruth):
     lazy = schema.lazy_submission(path)
     if lazy is None:
         return None
-    return _load_submission(gt, lazy, str(path), typed=True, read_boxes=_boxes_from_texts)
+    try:
+        return _load_submission(gt, lazy, str(path), read_boxes=_boxes_from_texts)
+    except (InputValueError, ChildProcessError):  # (the one-process reading says what is wrong,
+        return None  # or the problem it checks first)
 
 
-def _boxes_from_texts(texts: dict, tokens: list, where: str, typed=True) -> BoxSet | None:
+def _boxes_from_texts(texts: dict, tokens: list, where: str) -> BoxSet | None:
     """`boxes_from_results` on ``{token: undecoded list}`` (`schema.lazy_submission`): the
-    samples cut in two halves of equal text, one read here, the other by a forked process."""
+    samples cut in two halves of equal text, one read here, the other by a forked process.
+    None where the file has samples it does not evaluate (custom split: their box count, which
+    the limit applies to, is unknown undecoded)."""
+    if len(texts) != len(tokens):
+        return None
     ends = np.cumsum([len(texts[t]) for t in tokens])
     cut = int(np.searchsorted(ends, ends[-1] / 2)) + 1 if tokens else 0
     halves = map_forked(partial(_read_in_chunks, texts, where=where), [tokens[:cut], tokens[cut:]])
@@ -377,14 +386,16 @@ def _read_in_chunks(texts: dict, tokens: list, where: str) -> BoxSet | None:
     for i in range(0, max(len(tokens), 1), CHUNK_SAMPLES):
         chunk = tokens[i : i + CHUNK_SAMPLES]
         lists = schema.decode_predictions(texts, chunk)
-        boxes = None if lists is None else boxes_from_results(lists, chunk, where, typed=True)
+        if lists is None or max(map(len, lists.values()), default=0) > MAX_BOXES_PER_SAMPLE:
+            return None
+        boxes = boxes_from_results(lists, chunk, where, typed=True)
         if boxes is None:
             return None
         parts.append(boxes)
     return BoxSet.concat(parts)
 
 
-def _load_submission(gt: GroundTruth, data, where: str, typed=False, read_boxes=None):
+def _load_submission(gt: GroundTruth, data, where: str, typed: bool = False, read_boxes=None):
     _need(data, ("results", "meta"), where)
     res = data["results"]
     if not isinstance(data["meta"], dict):  # (meta: null used to surface as a TypeError)
@@ -392,7 +403,10 @@ def _load_submission(gt: GroundTruth, data, where: str, typed=False, read_boxes=
     if not isinstance(res, dict):
         raise InputValueError(f"{where}: 'results' must be an object {{sample_token: [boxes]}}")
     tokens = _sample_tokens(res, gt, where)
-    boxes = (read_boxes or boxes_from_results)(res, tokens, where, typed=typed)
+    if read_boxes is None:
+        boxes = boxes_from_results(res, tokens, where, typed=typed)
+    else:  # (undecoded lists: `_read_on_two_cores`)
+        boxes = read_boxes(res, tokens, where)
     if boxes is None:  # (typed only)
         return None
     # rows stay in the submission's order; sample indices point into the GT's token list
