@@ -98,8 +98,8 @@ def voxelize(
     #    (axis-major (3, P): each axis contiguous, so every pass below is a plain one)
     xyz = points[:, :3].t().to(torch.float32, memory_format=torch.contiguous_format, copy=True)
     cell = xyz.sub_(lo[:, None]).div_(vs[:, None]).floor_()  # (3, P) x, y, z, float; a copy
-    x, y, z = cell
-    outside = (x < 0) | (x >= nx) | (y < 0) | (y >= ny) | (z < 0) | (z >= nz)  # (P,)
+    grid = torch.tensor([nx, ny, nz], dtype=torch.float32, device=device)[:, None]
+    outside = (cell.amin(0) < 0).logical_or_((cell - grid).amax(0) >= 0)  # (P,) (fewest passes)
     cell = cell.to(key_dtype)  # (3, P); columns of outside points are garbage, never read
     key = (cell[2] * ny + cell[1]).mul_(nx).add_(cell[0])  # (P,) z-major linear key
     key.masked_fill_(outside, outside_key)
@@ -116,11 +116,15 @@ def voxelize(
     first_row = order.index_select(0, group_start)  # (G,) input row of each group's first point
 
     # 3. voxels numbered by their first point: the groups sorted by their first input row
-    first_row, group = torch.sort(first_row)  # (G,) rising first rows and their groups
+    #    (distinct rows: any sort will do; int32 sorts faster)
+    row_dtype = torch.int32 if P < 2**31 else torch.int64
+    first_row, group = torch.sort(first_row.to(row_dtype))  # (G,) rising first rows, groups
     voxel_row, group = first_row[:max_voxels], group[:max_voxels]  # (V,) each
     start = group_start.index_select(0, group)  # (V,) sorted position of its first point
     num_points = group_size.index_select(0, group).clamp_(max=max_points)  # (V,) points kept
-    coords = cell.index_select(1, voxel_row).flip(0).t().int().contiguous()  # (V, 3) z, y, x
+    coords = torch.stack(
+        [cell[a].index_select(0, voxel_row) for a in (2, 1, 0)], 1
+    ).int()  # (V, 3) z, y, x
 
     # 4. the slot of every kept point: the k-th kept point overall is point r of voxel v, at
     #    sorted position start[v] + r, and goes to flat slot v * max_points + r
