@@ -3,7 +3,7 @@
 A submission ``{"meta", "results": {sample_token: [box, ...]}}`` or a GT.json (the same plus
 ``samples``) decoded against these types comes out as one small C struct per box, every field
 already of the right JSON type and array length: about 2x faster than a generic parse into
-dicts (no dict per box, no hashing of its keys); `msf3d_minimal.eval.io` then copies the
+dicts (no dict per box, no hashing of its keys); `msf3d_minimal.eval.validate` then copies the
 numbers column by column.
 
 This is a fast path only. A file these types do not describe exactly (a missing field, a
