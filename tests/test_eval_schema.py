@@ -177,10 +177,16 @@ def test_out_of_range_num_pts_is_named(tmp_path, processes):
     assert fell_back(processes)
 
 
+def two_process_case(tmp_path, monkeypatch, num_samples: int):
+    """(GT dict, submission dict, its file) of a case read by two processes whatever its size."""
+    gt, sub = random_case(6, num_samples=num_samples, pred_nan_velocity=0.0)  # (strict JSON)
+    (tmp_path / "sub.json").write_text(json.dumps(sub))
+    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
+    return gt, sub, tmp_path / "sub.json"
+
+
 def test_two_processes_read_one_half_each(tmp_path, monkeypatch, no_generic):
-    gt, sub = random_case(6, num_samples=40, pred_nan_velocity=0.0)
-    path = tmp_path / "sub.json"
-    path.write_text(json.dumps(sub))
+    gt, sub, path = two_process_case(tmp_path, monkeypatch, num_samples=40)
     calls = []
 
     def spy(fn, halves):
@@ -188,7 +194,6 @@ def test_two_processes_read_one_half_each(tmp_path, monkeypatch, no_generic):
         calls.append((halves, out))
         return out
 
-    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
     monkeypatch.setattr(io, "map_forked", spy)
     g = load_gt(gt)
     boxes, meta = load_submission(path, g)
@@ -213,8 +218,7 @@ def test_box_limit_is_checked_on_both_paths(tmp_path, processes, extra_sample):
 
 
 def test_a_dead_child_process_means_one_process_reads(tmp_path, monkeypatch, no_generic):
-    gt, sub = random_case(6, num_samples=6, pred_nan_velocity=0.0)
-    (tmp_path / "sub.json").write_text(json.dumps(sub))
+    gt, sub, path = two_process_case(tmp_path, monkeypatch, num_samples=6)
     parent, real = os.getpid(), io._read_in_chunks
 
     def die_in_child(*args, **kwargs):
@@ -222,19 +226,16 @@ def test_a_dead_child_process_means_one_process_reads(tmp_path, monkeypatch, no_
             os._exit(3)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
     monkeypatch.setattr(io, "_read_in_chunks", die_in_child)
-    assert io._read_on_two_cores(tmp_path / "sub.json", load_gt(gt)) is None
     g = load_gt(gt)
-    assert same_boxes(load_submission(tmp_path / "sub.json", g)[0], load_submission(sub, g)[0])
+    assert io._read_on_two_cores(path, g) is None
+    assert same_boxes(load_submission(path, g)[0], load_submission(sub, g)[0])
 
 
 def test_two_processes_with_one_sample(tmp_path, monkeypatch, no_generic):
-    gt, sub = random_case(6, num_samples=1, pred_nan_velocity=0.0)
-    (tmp_path / "sub.json").write_text(json.dumps(sub))
-    monkeypatch.setattr(io, "TWO_CORES_FROM_BYTES", 0)
+    gt, sub, path = two_process_case(tmp_path, monkeypatch, num_samples=1)
     g = load_gt(gt)
-    assert same_boxes(load_submission(tmp_path / "sub.json", g)[0], load_submission(sub, g)[0])
+    assert same_boxes(load_submission(path, g)[0], load_submission(sub, g)[0])
 
 
 def test_submission_with_bare_nan_is_read_when_two_processes_would_be_used(
