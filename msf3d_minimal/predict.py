@@ -26,7 +26,7 @@ from msf3d_minimal.cli import add_dataset_options, add_runtime_options, check_ou
 from msf3d_minimal.constants import MODALITY_BRANCHES
 from msf3d_minimal.errors import add_debug_option, command_main
 from msf3d_minimal.eval.export import write_submission
-from msf3d_minimal.utils import progress
+from msf3d_minimal.utils import numpy_blas_on_one_thread, progress
 
 
 def decode_layers(model, outputs: dict, batch: dict, layers, topk: int | None = None) -> dict:
@@ -74,12 +74,14 @@ def predict_dataset(
     device = next(model.parameters()).device
     out: dict = {}
     t0 = time.perf_counter()
-    for batch in progress(ordered_loader(dataset, batch_size), desc="predict", quiet=quiet):
-        batch = to_device(batch, device)
-        per_layer = decode_layers(model, model(batch), batch, layers)
-        for layer, dets in per_layer.items():
-            for i, det in enumerate(dets):
-                out.setdefault(layer, {})[det["sample_token"]] = with_poses(det, batch, i)
+    batches = progress(ordered_loader(dataset, batch_size), desc="predict", quiet=quiet)
+    with numpy_blas_on_one_thread():  # (the same numbers, faster: see its docstring)
+        for batch in batches:
+            batch = to_device(batch, device)
+            per_layer = decode_layers(model, model(batch), batch, layers)
+            for layer, dets in per_layer.items():
+                for i, det in enumerate(dets):
+                    out.setdefault(layer, {})[det["sample_token"]] = with_poses(det, batch, i)
     n = len(dataset)
     log(f"predicted {n} samples in {time.perf_counter() - t0:.1f} s")
     return out

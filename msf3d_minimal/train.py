@@ -80,7 +80,13 @@ from msf3d_minimal.robustness import (
     frozen_batchnorm,
     modality_dropout_for_step,
 )
-from msf3d_minimal.utils import atomic_write_text, check_writable_dir, progress, seed_everything
+from msf3d_minimal.utils import (
+    atomic_write_text,
+    check_writable_dir,
+    numpy_blas_on_one_thread,
+    progress,
+    seed_everything,
+)
 
 # ---------------------------------------------------------------------------------------
 # 1. Optimiser with lr groups
@@ -323,20 +329,20 @@ def train(
             )
         cfg = Config.from_dict(ckpt["config"])
     data = dict(dataroot=dataroot, version=version, split=split, val_split=val_split)
-    run = build_run(
-        cfg, ctx, out_dir, data, max_samples, init_from if ckpt is None else (), teacher, say
-    )
-    if ckpt is not None:
-        restore_run(run, ckpt, resume, say)
-
-    n_params = sum(p.numel() for p in run.model.parameters())
-    say(
-        f"train {cfg.name}/{cfg.modality}: {len(run.dataset)} samples, {ctx.world_size} "
-        f"process(es) on {ctx.device}, {run.iters_per_epoch} it/epoch x {cfg.train.epochs} "
-        f"epochs, {n_params / 1e6:.2f} M parameters"
-    )
-    if run_epochs(run, data, max_steps, ckpt_every, log_every, quiet, say):
-        finish(run, say)
+    with numpy_blas_on_one_thread():  # (the same numbers, faster: see its docstring)
+        run = build_run(
+            cfg, ctx, out_dir, data, max_samples, init_from if ckpt is None else (), teacher, say
+        )
+        if ckpt is not None:
+            restore_run(run, ckpt, resume, say)
+        n_params = sum(p.numel() for p in run.model.parameters())
+        say(
+            f"train {cfg.name}/{cfg.modality}: {len(run.dataset)} samples, {ctx.world_size} "
+            f"process(es) on {ctx.device}, {run.iters_per_epoch} it/epoch x {cfg.train.epochs} "
+            f"epochs, {n_params / 1e6:.2f} M parameters"
+        )
+        if run_epochs(run, data, max_steps, ckpt_every, log_every, quiet, say):
+            finish(run, say)
     return run.history
 
 

@@ -130,6 +130,21 @@ def progress(iterable=None, *, total=None, desc: str = "", quiet: bool = False, 
 
 
 @contextlib.contextmanager
+def numpy_blas_on_one_thread():
+    """numpy's OpenBLAS on one thread inside the block (torch keeps its own threads).
+
+    The data pipeline's numpy products are small (points by 4x4 poses, box transforms); after
+    each, OpenBLAS's extra workers spin for a while and take the cores from torch's next
+    operations. One thread computes the same numbers (the work is split by rows, each row done
+    by the same kernel) and a tiny training step is faster: measured on 2 cores, LiDAR 0.225 ->
+    0.150 s, fusion 0.42 -> 0.31 s (an augmentation took 10-110 ms, now 4-9 ms)."""
+    from threadpoolctl import ThreadpoolController  # (here: the metric's users never need it)
+
+    with ThreadpoolController().select(internal_api="openblas").limit(limits=1):
+        yield
+
+
+@contextlib.contextmanager
 def no_gc():
     """Pause Python's cyclic garbage collector while building many small objects (JSON dicts,
     per-box tuples): they hold no cycles, and the collector's repeated scans of the growing heap

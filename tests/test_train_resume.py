@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 from train_helpers import DATAROOT, small_config, table_version, train_on_samples
@@ -135,3 +137,32 @@ def test_lidar_run_skips_the_images_and_trains_as_with_them(tmp_path, monkeypatc
     a = load_checkpoint(tmp_path / "blind" / "final.pt")["model"]
     b = load_checkpoint(tmp_path / "seeing" / "final.pt")["model"]
     assert _weights_equal(a, b)
+
+
+def test_numpy_on_one_blas_thread_trains_the_same_weights(tmp_path, monkeypatch):
+    from threadpoolctl import ThreadpoolController
+
+    import msf3d_minimal.train as train_module
+
+    cfg = small_config(modality="lidar")
+    train_on_samples(cfg, tmp_path / "one", max_samples=2, max_steps=2)
+    monkeypatch.setattr(train_module, "numpy_blas_on_one_thread", contextlib.nullcontext)
+    with ThreadpoolController().select(internal_api="openblas").limit(limits=2):
+        train_on_samples(cfg, tmp_path / "two", max_samples=2, max_steps=2)
+    one, two = (load_checkpoint(tmp_path / d / "latest.pt")["model"] for d in ("one", "two"))
+    assert _weights_equal(one, two)
+
+
+def test_numpy_blas_on_one_thread_sets_and_restores_the_thread_count():
+    from threadpoolctl import ThreadpoolController
+
+    from msf3d_minimal.utils import numpy_blas_on_one_thread
+
+    def openblas_threads():
+        return [lib["num_threads"] for lib in ThreadpoolController().select(internal_api="openblas").info()]  # fmt: skip
+
+    with ThreadpoolController().select(internal_api="openblas").limit(limits=2):
+        assert set(openblas_threads()) == {2}  # numpy's (and scipy's) OpenBLAS are loaded
+        with numpy_blas_on_one_thread():
+            assert set(openblas_threads()) == {1}
+        assert set(openblas_threads()) == {2}

@@ -32,6 +32,7 @@ from msf3d_minimal.data.augment import augment_batch  # noqa: E402
 from msf3d_minimal.loss import SetCriterion  # noqa: E402
 from msf3d_minimal.models import build_detector  # noqa: E402
 from msf3d_minimal.train import build_optimizer, build_scheduler  # noqa: E402
+from msf3d_minimal.utils import numpy_blas_on_one_thread  # noqa: E402
 
 BRANCHES = ("camera_branch", "lidar_branch", "head")
 
@@ -125,7 +126,8 @@ def main() -> None:
         f"threads {args.threads}, {steps} steps per modality, 1024^3 matmul {matmul_s(args.threads):.3f} s"
     )
     order = ["data", "augment", *BRANCHES, "forward", "loss + matching", "backward", "clip + AdamW"]
-    results = {m: profile_modality(m, args.dataroot, steps) for m in mods}
+    with numpy_blas_on_one_thread():  # as `train` runs its steps
+        results = {m: profile_modality(m, args.dataroot, steps) for m in mods}
     print("\n| phase (median s/step) | " + " | ".join(mods) + " |")
     print("|---|" + "---|" * len(mods))
     for phase in order:
