@@ -52,12 +52,11 @@ def normalize_images(images: torch.Tensor, mean, std, to_rgb: bool = True) -> to
     weights). ``mean`` and ``std`` are given in the output's channel order.
     """
     _check_images(images)
-    if images.dtype == torch.uint8 or not images.is_floating_point():
-        images = images.float()
     x = images if to_rgb else images.flip(-3)  # (..., 3, H, W) in the weights' order
-    mean = torch.as_tensor(mean, dtype=x.dtype, device=x.device).view(3, 1, 1)
-    std = torch.as_tensor(std, dtype=x.dtype, device=x.device).view(3, 1, 1)
-    return (x - mean) / std
+    dtype = x.dtype if x.is_floating_point() else torch.float32
+    mean = torch.as_tensor(mean, dtype=dtype, device=x.device).view(3, 1, 1)
+    std = torch.as_tensor(std, dtype=dtype, device=x.device).view(3, 1, 1)
+    return torch.sub(x, mean).div_(std)  # (uint8 is read as float32 by the subtraction itself)
 
 
 def pad_to_multiple(
