@@ -72,17 +72,27 @@ _DECODERS = {
 }
 
 
+def _mapped(path: str | Path) -> mmap.mmap | None:
+    """The file at ``path`` mapped read-only into memory (unmapped when the last reference to it,
+    or to a `msgspec.Raw` text in it, is freed); None when it cannot be read or is empty."""
+    try:
+        with open(path, "rb") as f:
+            return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):  # (an empty file: ValueError)
+        return None
+
+
 def decode(path: str | Path, kind: type) -> dict | None:
     """The file at ``path`` as a dict of its top-level fields, each box a `Prediction`
     (``kind`` `Submission`) or `GTBox` (`GTFile`); None when the file is not exactly of
     these types (or not JSON, or unreadable)."""
+    text = _mapped(path)
     try:
-        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as text:
-            try:
-                data = _DECODERS[kind].decode(text)
-            except msgspec.DecodeError:
-                data = _decode_bare_nan(text[:], kind) if text.find(b"NaN") >= 0 else None
-    except (OSError, ValueError, RecursionError, msgspec.DecodeError):  # (empty: ValueError)
+        try:
+            data = None if text is None else _DECODERS[kind].decode(text)
+        except msgspec.DecodeError:
+            data = _decode_bare_nan(text[:], kind) if text.find(b"NaN") >= 0 else None
+    except (RecursionError, msgspec.DecodeError):
         return None
     return None if data is None else {f: getattr(data, f) for f in kind.__struct_fields__}
 
@@ -90,15 +100,14 @@ def decode(path: str | Path, kind: type) -> dict | None:
 def lazy_submission(path: str | Path) -> dict | None:
     """The submission at ``path`` as a dict of its top-level fields, each ``results[token]`` the
     undecoded text of that sample's list (read by `decode_predictions`; the texts point into the
-    file mapped into memory, unmapped when the last of them is freed); None when the file is
-    not a JSON object of that shape or not strict JSON (e.g. bare NaN)."""
+    mapped file); None when the file is not a JSON object of that shape or not strict JSON (e.g.
+    bare NaN)."""
+    text = _mapped(path)
     try:
-        with open(path, "rb") as f:
-            text = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        data = _DECODERS[LazySubmission].decode(text)
-    except (OSError, ValueError, RecursionError, msgspec.DecodeError):  # (empty: ValueError)
+        data = None if text is None else _DECODERS[LazySubmission].decode(text)
+    except (RecursionError, msgspec.DecodeError):
         return None
-    return {"meta": data.meta, "results": data.results}
+    return None if data is None else {"meta": data.meta, "results": data.results}
 
 
 def decode_predictions(texts: dict, tokens: list) -> dict | None:
